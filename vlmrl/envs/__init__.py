@@ -1,0 +1,1 @@
+"""The driving environment (gymnasium) shared by the embedded simulator and CARLA."""

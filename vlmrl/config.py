@@ -43,7 +43,9 @@ class CarlaConfig(Section):
 class VlmConfig(Section):
     """The vision-language model and the contrasting language goals."""
 
-    model: str = Field("ViT-bigG-14/laion2b_s39b_b160k", description="open_clip name/pretrained, hf-hub:, file or folder")
+    model: str = Field(
+        "ViT-bigG-14/laion2b_s39b_b160k", description="open_clip name/pretrained, hf-hub:, file or folder"
+    )
     positive_goal: str = "The road is clear with no car accidents"
     negative_goal: str = "Two cars have collided with each other on the road"
     batch_size: int = Field(64, ge=1)
@@ -73,11 +75,15 @@ def resolve_config_path(name_or_path: str) -> Path:
     path = Path(name_or_path)
     if path.suffix in (".yaml", ".yml") or path.exists():
         if not path.is_file():
-            raise UserError(f"config file {path} not found: give a YAML file or one of: {', '.join(list_configs())}")
+            raise UserError(
+                f"config file {path} not found: give a YAML file or one of: {', '.join(list_configs())}"
+            )
         return path
     shipped = CONFIG_DIR / f"{name_or_path}.yaml"
     if not shipped.is_file():
-        raise UserError(f"unknown config {name_or_path!r}: use one of {', '.join(list_configs())} or a YAML file path")
+        raise UserError(
+            f"unknown config {name_or_path!r}: use one of {', '.join(list_configs())} or a YAML file path"
+        )
     return shipped
 
 

@@ -61,12 +61,23 @@ class DrivingState:
     @classmethod
     def stack(cls, states: list[DrivingState]) -> DrivingState:
         """Stack single-step states (or batches) into one batch along axis 0."""
-        return cls(**{f.name: np.concatenate([np.atleast_1d(getattr(s, f.name)) for s in states]) for f in fields(cls)})
+        return cls(
+            **{
+                f.name: np.concatenate([np.atleast_1d(getattr(s, f.name)) for s in states])
+                for f in fields(cls)
+            }
+        )
 
     @classmethod
     def zeros(cls, n: int) -> DrivingState:
         """A batch of n all-zero states (ints/bools as their zero); a base for tests and padding."""
-        kinds = {"collided": bool, "success": bool, "terminal": bool, "collision_kind": np.int64, "termination": np.int64}
+        kinds = {
+            "collided": bool,
+            "success": bool,
+            "terminal": bool,
+            "collision_kind": np.int64,
+            "termination": np.int64,
+        }
         return cls(**{f.name: np.zeros(n, dtype=kinds.get(f.name, np.float64)) for f in fields(cls)})
 
     def __len__(self) -> int:

@@ -1,0 +1,81 @@
+"""Config loading: defaults, overrides, and one-line errors with exit code 2."""
+
+from __future__ import annotations
+
+import pytest
+
+from vlmrl.cli import main
+from vlmrl.config import apply_override, dump_config, load_config, validate_config
+from vlmrl.errors import UserError
+
+
+def write(tmp_path, text: str):
+    path = tmp_path / "exp.yaml"
+    path.write_text(text)
+    return path
+
+
+def test_defaults_and_file_values(tmp_path):
+    assert load_config().env.world == "sim"
+    cfg = load_config(str(write(tmp_path, "seed: 7\nenv:\n  traffic: dense\n")))
+    assert (cfg.seed, cfg.env.traffic, cfg.env.map) == (7, "dense", "grid_small")
+
+
+def test_set_overrides_nested_keys_with_yaml_scalars(tmp_path):
+    cfg = load_config(
+        str(write(tmp_path, "env:\n  traffic: dense\n")), ["env.traffic=empty", "carla.port=2010", "seed=3"]
+    )
+    assert (cfg.env.traffic, cfg.carla.port, cfg.seed) == ("empty", 2010, 3)
+
+
+@pytest.mark.parametrize(
+    ("text", "overrides", "expected"),
+    [
+        ("env:\n  trafic: dense\n", [], "unknown key 'env.trafic'"),
+        ("carla:\n  port: many\n", [], "key 'carla.port'"),
+        ("env:\n  traffic: rush\n", [], "key 'env.traffic'"),
+        ("", ["carla.port=0"], "key 'carla.port'"),
+        ("env: [1, 2\n", [], "not valid YAML"),
+        ("- a\n- b\n", [], "expected a mapping"),
+    ],
+)
+def test_bad_config_is_one_line_naming_file_and_key(tmp_path, text, overrides, expected):
+    path = write(tmp_path, text)
+    with pytest.raises(UserError) as info:
+        load_config(str(path), overrides)
+    message = str(info.value)
+    assert expected in message and str(path) in message and "\n" not in message
+
+
+def test_missing_file_and_unknown_name():
+    with pytest.raises(UserError, match="not found"):
+        load_config("no/such/file.yaml")
+    with pytest.raises(UserError, match="unknown config 'no_such_method'"):
+        load_config("no_such_method")
+
+
+def test_malformed_override():
+    with pytest.raises(UserError, match="KEY=VALUE"):
+        apply_override({}, "env.traffic")
+    with pytest.raises(UserError, match="is a value, not a section"):
+        apply_override({"seed": 1}, "seed.x=2")
+
+
+def test_dump_round_trips():
+    import yaml
+
+    cfg = load_config(None, ["env.traffic=dense"])
+    assert validate_config(yaml.safe_load(dump_config(cfg))) == cfg
+
+
+def test_cli_reports_bad_config_with_exit_2(tmp_path, capsys):
+    path = write(tmp_path, "env:\n  trafic: dense\n")
+    assert main(["doctor", "--config", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("vlmrl: error: config") and len(err.splitlines()) == 1
+
+
+def test_doctor_runs_and_exits_0(capsys):
+    assert main(["doctor", "--port", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "torch" in out and "CARLA server" in out and "not reachable" in out

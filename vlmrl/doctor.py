@@ -1,0 +1,117 @@
+"""`vlmrl doctor`: what is installed and reachable on this machine; always exits 0."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import json
+import os
+import socket
+from pathlib import Path
+
+DISTRIBUTIONS = (
+    "torch",
+    "torchvision",
+    "open_clip_torch",
+    "stable-baselines3",
+    "gymnasium",
+    "carla",
+    "numpy",
+)
+OPEN_CLIP_WEIGHT_FILES = ("open_clip_model.safetensors", "open_clip_pytorch_model.bin")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "doctor", help="print what is installed and reachable (versions, CUDA, weights, CARLA)"
+    )
+    parser.add_argument(
+        "--config", help="experiment config whose carla.host/port to probe (default: 127.0.0.1:2000)"
+    )
+    parser.add_argument("--host", help="CARLA server host (overrides the config)")
+    parser.add_argument("--port", type=int, help="CARLA server port (overrides the config)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vlmrl.config import load_config
+
+    carla_cfg = load_config(args.config).carla
+    host = args.host or carla_cfg.host
+    port = args.port or carla_cfg.port
+    report = {
+        "versions": {name: _version(name) for name in DISTRIBUTIONS},
+        "accelerator": _accelerator(),
+        "vlm_weights": local_vlm_weights(),
+        "carla_server": probe_carla(host, port),
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return 0
+    print("vlmrl doctor")
+    for name, version in report["versions"].items():
+        print(f"  {name:<18} {version or 'not installed'}")
+    print(f"  accelerator        {report['accelerator']}")
+    weights = report["vlm_weights"]
+    print(
+        f"  VLM weights        {len(weights)} found locally"
+        + (":" if weights else " (open_clip weights: none)")
+    )
+    for entry in weights:
+        print(f"    - {entry['name']}  ({entry['path']})")
+    server = report["carla_server"]
+    print(
+        f"  CARLA server       {host}:{port} {'answers' if server['reachable'] else 'not reachable'}"
+        + (f" (server {server['server_version']})" if server.get("server_version") else "")
+        + (f": {server['detail']}" if server.get("detail") else "")
+    )
+    return 0
+
+
+def _version(distribution: str) -> str | None:
+    try:
+        return importlib.metadata.version(distribution)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+
+
+def _accelerator() -> str:
+    import torch
+
+    if torch.cuda.is_available():
+        return f"CUDA {torch.version.cuda}: " + ", ".join(
+            torch.cuda.get_device_name(i) for i in range(torch.cuda.device_count())
+        )
+    return "CPU only (no CUDA device)"
+
+
+def local_vlm_weights() -> list[dict[str, str]]:
+    """open_clip weights in the Hugging Face cache (the layout `hf-hub:` and open_clip's pretrained tags use)."""
+    hub_cache = Path(
+        os.environ.get("HF_HUB_CACHE")
+        or Path(os.environ.get("HF_HOME", Path.home() / ".cache" / "huggingface")) / "hub"
+    )
+    found = []
+    for weights in sorted(hub_cache.glob("models--*/snapshots/*/*")):
+        if weights.name in OPEN_CLIP_WEIGHT_FILES:
+            repo = weights.parents[2].name.removeprefix("models--").replace("--", "/")
+            found.append({"name": f"hf-hub:{repo}", "path": str(weights)})
+    return found
+
+
+def probe_carla(host: str, port: int, timeout_s: float = 1.0) -> dict:
+    """Whether a CARLA server answers at host:port: a TCP connect first, then the client's version query."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        return {"reachable": False, "detail": exc.strerror or str(exc)}
+    try:
+        import carla
+
+        client = carla.Client(host, port)
+        client.set_timeout(timeout_s * 3)
+        return {"reachable": True, "server_version": client.get_server_version()}
+    except RuntimeError as exc:
+        return {"reachable": False, "detail": f"port open but no CARLA answer ({exc})"}

@@ -1,0 +1,218 @@
+"""Compile an OpenDRIVE file into a LaneGraph, using the CARLA client's own parser (no server needed)."""
+
+from __future__ import annotations
+
+import math
+import xml.etree.ElementTree as ET
+
+import numpy as np
+
+from vlmrl.errors import UserError
+from vlmrl.maps.codes import MarkingType, RoadOption
+from vlmrl.maps.conflicts import junction_conflicts
+from vlmrl.maps.graph import LaneGraph
+from vlmrl.maps.source import MapSource
+from vlmrl.maps.spawn import derive_spawn_points
+
+SAMPLE_STEP_M = 0.5  # OpenDRIVE s step at which CARLA is asked for lane centre points
+MAX_POINT_SPACING_M = 1.0  # the stored polylines are resampled to at most this spacing
+SECTION_END_EPS_M = 1e-3  # CARLA returns no waypoint exactly at a section's end, so stay this far inside
+TURN_THRESHOLD_DEG = 35.0  # heading change through a connector above which it is a LEFT/RIGHT turn
+TRAFFIC_LIGHT_TYPE = "1000001"
+
+LaneKey = tuple[int, int, int]  # (road id, section index, lane id)
+
+
+def compile_lane_graph(source: MapSource) -> LaneGraph:
+    """Parse `source` with carla.Map and turn its driving lanes into flat arrays."""
+    import carla
+
+    sections = _section_bounds(source.opendrive_root())
+    cmap = carla.Map(source.name, source.text())
+    topology = cmap.get_topology()
+    start_waypoints: dict[LaneKey, object] = {}
+    for entry, _ in topology:
+        start_waypoints.setdefault(_key(entry), entry)
+    sampled = {}
+    for key, entry in start_waypoints.items():
+        lane = _sample_lane(cmap, key, sections)
+        if lane is not None:
+            sampled[key] = (entry, lane)
+    if not sampled:
+        raise UserError(f"map {source.path} has no driving lanes: give an OpenDRIVE file with driving lanes")
+    keys = list(sampled)
+    index = {key: i for i, key in enumerate(keys)}
+    successors: list[list[int]] = [[] for _ in keys]
+    for entry, exit_ in topology:
+        a, b = index.get(_key(entry)), index.get(_key(exit_))
+        if a is not None and b is not None and a != b and b not in successors[a]:
+            successors[a].append(b)
+    arrays = _lane_arrays(cmap, keys, sampled, sections)
+    arrays.update(_neighbor_arrays(cmap, keys, index, sections))
+    arrays["successor_start"] = np.concatenate([[0], np.cumsum([len(s) for s in successors])]).astype(
+        np.int64
+    )
+    arrays["successor_index"] = np.array([j for s in successors for j in s], dtype=np.int64)
+    arrays.update(_signal_arrays(cmap, keys, sections))
+    arrays["conflicts"] = junction_conflicts(
+        arrays["lane_start"], arrays["points"], arrays["lane_junction"], successors
+    )
+    arrays.update(
+        derive_spawn_points(
+            arrays["lane_start"], arrays["points"], arrays["point_yaw"], arrays["point_s"],
+            arrays["lane_length_m"], arrays["lane_junction"], successors,
+        )
+    )  # fmt: skip
+    return LaneGraph.from_arrays(source.name, arrays)
+
+
+def _key(waypoint) -> LaneKey:
+    return (int(waypoint.road_id), int(waypoint.section_id), int(waypoint.lane_id))
+
+
+def _section_bounds(root: ET.Element) -> dict[tuple[int, int], tuple[float, float]]:
+    """(road id, section index) -> (s_start, s_end) from the XML; carla's API does not expose them."""
+    bounds = {}
+    for road in root.iter("road"):
+        try:
+            road_id, length = int(road.get("id", "")), float(road.get("length", ""))
+        except ValueError:
+            continue
+        starts = [float(section.get("s", "0")) for section in road.iterfind("lanes/laneSection")]
+        for i, s0 in enumerate(starts):
+            bounds[(road_id, i)] = (s0, starts[i + 1] if i + 1 < len(starts) else length)
+    return bounds
+
+
+def _lane_s_range(key: LaneKey, sections) -> tuple[float, float] | None:
+    """OpenDRIVE s at the lane's start and end, in its driving direction (lanes with id > 0 run toward s=0)."""
+    bounds = sections.get(key[:2])
+    if bounds is None:
+        return None
+    s0, s1 = bounds
+    eps = min(SECTION_END_EPS_M, (s1 - s0) / 4)
+    s0, s1 = s0 + eps, s1 - eps
+    return (s0, s1) if key[2] < 0 else (s1, s0)
+
+
+def _sample_lane(cmap, key: LaneKey, sections) -> dict[str, np.ndarray] | None:
+    """Lane centre x, y, yaw, width sampled every SAMPLE_STEP_M of s, resampled to <= 1 m arc spacing."""
+    s_range = _lane_s_range(key, sections)
+    if s_range is None:
+        return None
+    n_samples = max(2, math.ceil(abs(s_range[1] - s_range[0]) / SAMPLE_STEP_M) + 1)
+    rows = []
+    for s in np.linspace(s_range[0], s_range[1], n_samples):
+        wp = cmap.get_waypoint_xodr(key[0], key[2], float(s))
+        if wp is not None and wp.section_id == key[1]:
+            loc, yaw_deg = wp.transform.location, wp.transform.rotation.yaw
+            rows.append((loc.x, loc.y, math.radians(yaw_deg), wp.lane_width))
+    if len(rows) < 2:
+        return None
+    raw = np.array(rows)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(raw[:, :2], axis=0), axis=1))])
+    if arc[-1] <= 0.0:
+        return None
+    n_segments = max(1, math.ceil(arc[-1] / MAX_POINT_SPACING_M))
+    s = np.linspace(0.0, arc[-1], n_segments + 1)
+    yaw = np.interp(s, arc, np.unwrap(raw[:, 2]))
+    return {
+        "points": np.stack([np.interp(s, arc, raw[:, 0]), np.interp(s, arc, raw[:, 1])], axis=1),
+        "yaw": np.arctan2(np.sin(yaw), np.cos(yaw)),
+        "turn_deg": math.degrees(yaw[-1] - yaw[0]),
+        "s": s,
+        "width": np.interp(s, arc, raw[:, 3]),
+    }
+
+
+def _mid_waypoint(cmap, key: LaneKey, sections):
+    s_range = _lane_s_range(key, sections)
+    return cmap.get_waypoint_xodr(key[0], key[2], float(sum(s_range) / 2))
+
+
+def _lane_arrays(cmap, keys, sampled, sections) -> dict[str, np.ndarray]:
+    lanes = [sampled[key][1] for key in keys]
+    counts = np.array([len(lane["s"]) for lane in lanes])
+    junction, left, right, option = [], [], [], []
+    for key in keys:
+        entry, lane = sampled[key]
+        junction.append(entry.junction_id if entry.is_junction else -1)
+        mid = _mid_waypoint(cmap, key, sections) or entry
+        left.append(MarkingType[mid.left_lane_marking.type.name])
+        right.append(MarkingType[mid.right_lane_marking.type.name])
+        option.append(_connector_option(lane["turn_deg"]) if entry.is_junction else RoadOption.LANEFOLLOW)
+    return {
+        "lane_start": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        "points": np.concatenate([lane["points"] for lane in lanes]),
+        "point_yaw": np.concatenate([lane["yaw"] for lane in lanes]),
+        "point_s": np.concatenate([lane["s"] for lane in lanes]),
+        "point_width": np.concatenate([lane["width"] for lane in lanes]),
+        "point_lane": np.repeat(np.arange(len(keys), dtype=np.int64), counts),
+        "lane_length_m": np.array([lane["s"][-1] for lane in lanes]),
+        "lane_junction": np.array(junction, dtype=np.int64),
+        "lane_left_marking": np.array(left, dtype=np.int8),
+        "lane_right_marking": np.array(right, dtype=np.int8),
+        "lane_road_id": np.array([k[0] for k in keys], dtype=np.int64),
+        "lane_section_id": np.array([k[1] for k in keys], dtype=np.int64),
+        "lane_lane_id": np.array([k[2] for k in keys], dtype=np.int64),
+        "lane_option": np.array(option, dtype=np.int8),
+    }
+
+
+def _connector_option(turn_deg: float) -> RoadOption:
+    """Heading change through a junction connector -> LEFT / RIGHT / STRAIGHT (yaw grows turning right)."""
+    if turn_deg > TURN_THRESHOLD_DEG:
+        return RoadOption.RIGHT
+    if turn_deg < -TURN_THRESHOLD_DEG:
+        return RoadOption.LEFT
+    return RoadOption.STRAIGHT
+
+
+def _neighbor_arrays(cmap, keys, index, sections) -> dict[str, np.ndarray]:
+    """Same-direction lanes beside each lane (outside junctions) where CARLA's lane-change rule allows it."""
+    import carla
+
+    left = np.full(len(keys), -1, dtype=np.int64)
+    right = np.full(len(keys), -1, dtype=np.int64)
+    for i, key in enumerate(keys):
+        mid = _mid_waypoint(cmap, key, sections)
+        if mid is None or mid.is_junction:
+            continue
+        allowed = mid.lane_change
+        for side, getter, target in (
+            (carla.LaneChange.Left, mid.get_left_lane, left),
+            (carla.LaneChange.Right, mid.get_right_lane, right),
+        ):
+            if not (allowed & side):
+                continue
+            other = getter()
+            j = index.get(_key(other)) if other is not None else None
+            if j is not None and (other.lane_id > 0) == (key[2] > 0):
+                target[i] = j
+    return {"left_neighbor": left, "right_neighbor": right}
+
+
+def _signal_arrays(cmap, keys, sections) -> dict[str, np.ndarray]:
+    """Traffic lights (one per OpenDRIVE signal id) and the lanes whose entry each one controls."""
+    lights: dict[str, tuple[float, float, float]] = {}
+    controlled: set[tuple[int, int]] = set()
+    order: list[str] = []
+    for landmark in cmap.get_all_landmarks():
+        if landmark.type != TRAFFIC_LIGHT_TYPE:
+            continue
+        if landmark.id not in lights:
+            t = landmark.transform
+            lights[landmark.id] = (t.location.x, t.location.y, t.rotation.yaw)
+            order.append(landmark.id)
+        signal = order.index(landmark.id)
+        for lane, key in enumerate(keys):
+            s0, s1 = sections[key[:2]]
+            if key[0] != landmark.road_id or not (s0 - 1e-6 <= landmark.s <= s1 + 1e-6):
+                continue
+            if any(lo <= key[2] <= hi for lo, hi in landmark.get_lane_validities()):
+                controlled.add((signal, lane))
+    return {
+        "signals": np.array([lights[i] for i in order], dtype=np.float64).reshape(-1, 3),
+        "signal_ids": np.array(order, dtype=str),
+        "signal_lanes": np.array(sorted(controlled), dtype=np.int64).reshape(-1, 2),
+    }

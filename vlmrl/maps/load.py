@@ -1,0 +1,28 @@
+"""`load_map`: resolve a map name or path, then read its compiled lane graph from cache or compile it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from vlmrl.maps.cache import cache_path, read_cached, write_cached
+from vlmrl.maps.graph import LaneGraph
+from vlmrl.maps.source import resolve_map
+
+
+def load_map(name_or_path: str | Path, *, use_cache: bool = True) -> LaneGraph:
+    """A shipped town name or any .xodr path -> its LaneGraph (compiled once, then cached on disk)."""
+    source = resolve_map(name_or_path)
+    path = cache_path(source.data)
+    if use_cache:
+        arrays = read_cached(path)
+        if arrays is not None:
+            try:
+                return LaneGraph.from_arrays(source.name, arrays)
+            except KeyError:
+                pass
+    from vlmrl.maps.compile import compile_lane_graph
+
+    graph = compile_lane_graph(source)
+    if use_cache:
+        write_cached(path, graph.arrays())
+    return graph

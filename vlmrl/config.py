@@ -59,6 +59,78 @@ class RewardConfig(Section):
     params: dict[str, Any] = Field(default_factory=dict)
 
 
+class SacConfig(Section):
+    """SAC hyper-parameters; defaults are the reference's SAC_CLIP (spec 4.1)."""
+
+    learning_rate: float = Field(1e-4, gt=0, description="start of the quadratic decay schedule")
+    learning_rate_final: float = Field(5e-7, ge=0, description="end of the schedule")
+    buffer_size: int = Field(100_000, ge=1)
+    batch_size: int = Field(256, ge=1)
+    learning_starts: int = Field(10_000, ge=0, description="uniform random actions before this step")
+    train_freq: int = Field(64, ge=1, description="env steps (per env) between update phases")
+    gradient_steps: int = Field(64, ge=1, description="gradient steps per update phase")
+    tau: float = Field(0.02, gt=0, le=1)
+    ent_coef: float | Literal["auto"] = "auto"
+    target_entropy: float = -2.0
+    use_sde: bool = True
+    log_std_init: float = -3.0
+    sde_sample_freq: int = Field(-1, description="-1: new gSDE noise once per rollout")
+
+
+class PpoConfig(Section):
+    """PPO hyper-parameters; defaults are the reference's (spec 4.1)."""
+
+    learning_rate: float = Field(1e-4, gt=0, description="start of the quadratic decay schedule")
+    learning_rate_final: float = Field(1e-6, ge=0, description="end of the schedule")
+    n_steps: int = Field(1024, ge=2, description="rollout length per env")
+    batch_size: int = Field(64, ge=2)
+    n_epochs: int = Field(10, ge=1)
+    gae_lambda: float = Field(0.95, ge=0, le=1)
+    clip_range: float = Field(0.2, gt=0)
+    ent_coef: float = Field(0.05, ge=0)
+    vf_coef: float = Field(0.5, ge=0)
+    max_grad_norm: float = Field(0.5, gt=0)
+
+
+class AlgoConfig(Section):
+    """The RL algorithm, its policy network and its hyper-parameters."""
+
+    name: Literal["sac", "ppo"] = "sac"
+    gamma: float = Field(0.98, gt=0, le=1)
+    lr_schedule_power: float = Field(2.0, gt=0, description="lr = final + (start - final) * remaining**power")
+    net_arch: list[int] = Field(default_factory=lambda: [500, 300], description="policy/value MLP widths")
+    features_dim: int = Field(256, ge=1, description="BEV CNN output width")
+    cnn_channels: list[int] = Field(
+        default_factory=lambda: [8, 16, 32, 64, 128, 256], description="the six BEV conv layers' widths"
+    )
+    autocast_bf16: bool = Field(False, description="run the feature extractor under bf16 autocast")
+    sac: SacConfig = Field(default_factory=SacConfig)
+    ppo: PpoConfig = Field(default_factory=PpoConfig)
+
+
+class TrainConfig(Section):
+    """How long and where a training run goes, and how it logs and checkpoints."""
+
+    total_steps: int = Field(1_000_000, ge=1)
+    n_envs: int = Field(1, ge=1, description="environments; more than one run in subprocesses")
+    device: str = "auto"
+    torch_threads: int = Field(0, ge=0, description="learner threads; 0 = one per core")
+    labeller_threads: int = Field(1, ge=1, description="torch threads of the reward labeller")
+    labeller_queue: int = Field(
+        1024, ge=1, description="transitions waiting for a reward before the env waits"
+    )
+    checkpoint_every: int = Field(10_000, ge=1)
+    log_every: int = Field(1_000, ge=1, description="env steps between CSV/TensorBoard rows")
+    metrics_window: int = Field(100, ge=1, description="episodes the training metrics average over")
+
+
+class ProfileConfig(Section):
+    """Which hardware profile sized the update work, and what it changed from the method's file."""
+
+    name: Literal["cpu", "gpu"] = "gpu"
+    changes: dict[str, Any] = Field(default_factory=dict)
+
+
 class ExperimentConfig(Section):
     """A whole experiment."""
 
@@ -68,6 +140,9 @@ class ExperimentConfig(Section):
     carla: CarlaConfig = Field(default_factory=CarlaConfig)
     vlm: VlmConfig = Field(default_factory=VlmConfig)
     reward: RewardConfig = Field(default_factory=RewardConfig)
+    algo: AlgoConfig = Field(default_factory=AlgoConfig)
+    train: TrainConfig = Field(default_factory=TrainConfig)
+    profile: ProfileConfig = Field(default_factory=ProfileConfig)
 
 
 def resolve_config_path(name_or_path: str) -> Path:

@@ -1,0 +1,260 @@
+"""Rewards computed from a VLM: VLM-RL (CLG + hierarchical synthesis) and its ablations, and the VLM baselines.
+
+Defaults reproduce the reference's behaviour (see docs/rewards.md for every constant and why).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from vlmrl.envs.state import DrivingState
+from vlmrl.rewards import factors, semantic
+from vlmrl.rewards.base import RewardMethod, RewardParams, register
+
+
+class SynthesisParams(RewardParams):
+    """Hierarchical synthesis (Eq. 11) and the final reward (Eq. 12)."""
+
+    v_max_kmh: float = Field(
+        25.0, gt=0, description="v_max: target speed = r'_CLG * v_max (reference: 25 km/h)"
+    )
+    max_lateral_offset_m: float = Field(3.0, gt=0, description="f_center reaches 0 here")
+    max_heading_error_rad: float = Field(math.pi / 2, gt=0, description="f_angle reaches 0 here")
+    max_lateral_offset_std_m: float = Field(0.4, gt=0, description="f_stability reaches 0 here")
+    rho: float = Field(1.0, gt=0, description="weight of r_synthesis in Eq. 12")
+    success_reward: float = Field(0.0, description="r_task on a success step (the reference pays none)")
+    terminal_penalty: float = Field(
+        -10.0, description="reward on a failure step, replacing the rest (reference)"
+    )
+
+
+class ClgParams(SynthesisParams):
+    """CLG (Eq. 7) with normalisation thresholds (Eq. 10) on the alpha-weighted score."""
+
+    positive_goal: str = semantic.POSITIVE_GOAL
+    negative_goal: str = semantic.NEGATIVE_GOAL
+    alpha: float = Field(0.5, ge=0, le=1, description="weight of the positive goal; beta = 1 - alpha")
+    # -0.015 on 0.5*(pos - neg) is the reference's 0.03 on (neg - pos); the paper prints -0.03 (docs/rewards.md).
+    theta_min: float = -0.015
+    theta_max: float = 0.0
+
+    @model_validator(mode="after")
+    def _thresholds_ordered(self) -> ClgParams:
+        if not self.theta_min < self.theta_max:
+            raise ValueError(f"theta_min ({self.theta_min}) must be below theta_max ({self.theta_max})")
+        return self
+
+
+class PositiveOnlyParams(ClgParams):
+    """VLM-RL-pos: alpha = 1, the score is sim(pos); thresholds must sit in the model's similarity range."""
+
+    alpha: float = Field(1.0, ge=0, le=1)
+    theta_min: float = 0.20
+    theta_max: float = 0.23
+
+
+class NegativeOnlyParams(ClgParams):
+    """VLM-RL-neg: alpha = 0, the score is -sim(neg); thresholds must sit in the model's similarity range."""
+
+    alpha: float = Field(0.0, ge=0, le=1)
+    theta_min: float = -0.23
+    theta_max: float = -0.20
+
+
+@register
+class VlmRl(RewardMethod):
+    name = "vlm_rl"
+    paper_name = "VLM-RL"
+    description = (
+        "CLG score (pos and neg goals) -> target speed, times centre/heading/stability factors (the paper's)"
+    )
+    needs_vlm = True
+    Params = ClgParams
+    params: ClgParams
+
+    def prompts(self) -> dict[str, str]:
+        roles = {}
+        if self.params.alpha > 0:
+            roles["positive"] = self.params.positive_goal
+        if self.params.alpha < 1:
+            roles["negative"] = self.params.negative_goal
+        return roles
+
+    def score(self, image_embeddings: np.ndarray, text_embeddings: Mapping[str, np.ndarray]) -> np.ndarray:
+        alpha, unused = self.params.alpha, np.zeros(len(image_embeddings))
+        pos = semantic.similarity(image_embeddings, text_embeddings["positive"]) if alpha > 0 else unused
+        neg = semantic.similarity(image_embeddings, text_embeddings["negative"]) if alpha < 1 else unused
+        return semantic.clg_score(pos, neg, alpha)
+
+    def normalised(self, score: np.ndarray) -> np.ndarray:
+        """r'_CLG in [0, 1] (Eq. 10)."""
+        return semantic.normalise_score(score, self.params.theta_min, self.params.theta_max)
+
+    def synthesis(self, score: np.ndarray, state: DrivingState) -> np.ndarray:
+        """R_synthesis = r_speed * f_center * f_angle * f_stability (Eq. 11)."""
+        p = self.params
+        target_kmh = self.normalised(score) * p.v_max_kmh
+        return (
+            factors.speed_alignment(state.speed_kmh, target_kmh, p.v_max_kmh)
+            * factors.centering_factor(state.lateral_offset_m, p.max_lateral_offset_m)
+            * factors.angle_factor(state.heading_error_rad, p.max_heading_error_rad)
+            * factors.stability_factor(state.lateral_offset_std_m, p.max_lateral_offset_std_m)
+        )
+
+    def reward(self, score: np.ndarray | None, state: DrivingState) -> np.ndarray:
+        """r' = r_task + rho * R_synthesis (Eq. 12); a failure step gets the terminal penalty instead."""
+        p = self.params
+        task = p.success_reward * np.atleast_1d(state.success)
+        total = task + p.rho * self.synthesis(np.asarray(score), state)
+        return np.where(factors.failed(state), p.terminal_penalty, total)
+
+
+@register
+class VlmRlPositive(VlmRl):
+    name = "vlm_rl_pos"
+    paper_name = "VLM-RL-pos"
+    description = "ablation of VLM-RL with the positive goal only (score = sim(pos))"
+    Params = PositiveOnlyParams
+
+
+@register
+class VlmRlNegative(VlmRl):
+    name = "vlm_rl_neg"
+    paper_name = "VLM-RL-neg"
+    description = "ablation of VLM-RL with the negative goal only (score = -sim(neg))"
+    Params = NegativeOnlyParams
+
+
+class BaselineParams(RewardParams):
+    """What every VLM baseline shares: the reference gives them no terminal penalty (0 keeps that)."""
+
+    terminal_penalty: float = Field(0.0, description="reward on a failure step, replacing the rest; 0 = none")
+
+
+def _with_penalty(reward: np.ndarray, state: DrivingState, penalty: float) -> np.ndarray:
+    return (
+        np.where(factors.failed(state), penalty, reward) if penalty else np.asarray(reward, dtype=np.float64)
+    )
+
+
+class LordParams(BaselineParams):
+    negative_goal: str = semantic.NEGATIVE_GOAL
+
+
+@register
+class Lord(RewardMethod):
+    name = "lord"
+    paper_name = "LORD"
+    description = "1 - sim(neg): distance from the negative goal only (Eq. 6)"
+    needs_vlm = True
+    Params = LordParams
+    params: LordParams
+
+    def prompts(self) -> dict[str, str]:
+        return {"negative": self.params.negative_goal}
+
+    def score(self, image_embeddings: np.ndarray, text_embeddings: Mapping[str, np.ndarray]) -> np.ndarray:
+        return semantic.lord_score(semantic.similarity(image_embeddings, text_embeddings["negative"]))
+
+    def reward(self, score: np.ndarray | None, state: DrivingState) -> np.ndarray:
+        return _with_penalty(np.asarray(score, dtype=np.float64), state, self.params.terminal_penalty)
+
+
+class LordSpeedParams(LordParams):
+    target_speed_kmh: float = Field(20.0, gt=0, description="speed bonus 1 - |v - target|/target")
+
+
+@register
+class LordSpeed(Lord):
+    name = "lord_speed"
+    paper_name = "LORD-Speed"
+    description = "LORD plus a dense speed bonus 1 - |v - 20|/20 (v in km/h)"
+    Params = LordSpeedParams
+    params: LordSpeedParams
+
+    def reward(self, score: np.ndarray | None, state: DrivingState) -> np.ndarray:
+        target = self.params.target_speed_kmh
+        bonus = 1.0 - np.abs(np.asarray(state.speed_kmh) - target) / target
+        return _with_penalty(np.asarray(score) + bonus, state, self.params.terminal_penalty)
+
+
+class TargetParams(BaselineParams):
+    target_prompt: str = semantic.SAFE_DRIVING_TARGET
+
+
+class VlmRmParams(TargetParams):
+    baseline_prompt: str = semantic.CAR_BASELINE
+    alpha: float = Field(0.5, ge=0, le=1, description="1 = project fully onto the baseline->target line")
+
+
+@register
+class VlmRm(RewardMethod):
+    name = "vlm_rm"
+    paper_name = "VLM-RM"
+    description = (
+        "goal-baseline regularised CLIP reward: 1 - |(x - t) P|^2 / 2, projection onto target - baseline"
+    )
+    needs_vlm = True
+    Params = VlmRmParams
+    params: VlmRmParams
+
+    def prompts(self) -> dict[str, str]:
+        return {"target": self.params.target_prompt, "baseline": self.params.baseline_prompt}
+
+    def score(self, image_embeddings: np.ndarray, text_embeddings: Mapping[str, np.ndarray]) -> np.ndarray:
+        return semantic.vlm_rm_score(
+            image_embeddings, text_embeddings["target"], text_embeddings["baseline"], self.params.alpha
+        )
+
+    def reward(self, score: np.ndarray | None, state: DrivingState) -> np.ndarray:
+        return _with_penalty(np.asarray(score, dtype=np.float64), state, self.params.terminal_penalty)
+
+
+class VlmSrParams(TargetParams):
+    threshold: float = Field(0.32, description="success when sim(target) exceeds it")
+    reward_success: float = 1.0
+    reward_failure: float = -1.0
+
+
+@register
+class VlmSr(RewardMethod):
+    name = "vlm_sr"
+    paper_name = "VLM-SR"
+    description = "binary success reward: +1 if sim(target) > 0.32, else -1"
+    needs_vlm = True
+    Params = VlmSrParams
+    params: VlmSrParams
+
+    def prompts(self) -> dict[str, str]:
+        return {"target": self.params.target_prompt}
+
+    def score(self, image_embeddings: np.ndarray, text_embeddings: Mapping[str, np.ndarray]) -> np.ndarray:
+        return semantic.similarity(image_embeddings, text_embeddings["target"])
+
+    def reward(self, score: np.ndarray | None, state: DrivingState) -> np.ndarray:
+        p = self.params
+        binary = np.where(np.asarray(score) > p.threshold, p.reward_success, p.reward_failure)
+        return _with_penalty(binary, state, p.terminal_penalty)
+
+
+@register
+class RoboClip(RewardMethod):
+    name = "roboclip"
+    paper_name = "RoboCLIP"
+    description = "dense per-frame sim(target) (the paper's adaptation of RoboCLIP's episode reward)"
+    needs_vlm = True
+    Params = TargetParams
+    params: TargetParams
+
+    def prompts(self) -> dict[str, str]:
+        return {"target": self.params.target_prompt}
+
+    def score(self, image_embeddings: np.ndarray, text_embeddings: Mapping[str, np.ndarray]) -> np.ndarray:
+        return semantic.similarity(image_embeddings, text_embeddings["target"])
+
+    def reward(self, score: np.ndarray | None, state: DrivingState) -> np.ndarray:
+        return _with_penalty(np.asarray(score, dtype=np.float64), state, self.params.terminal_penalty)

@@ -134,7 +134,9 @@ class Lattice:
     def __init__(self, spec: TownSpec) -> None:
         self.spec = spec
         self.position: dict[Node, tuple[float, float]] = {
-            (i, j): (x, -y) for i, x in enumerate(spec.xs) for j, y in enumerate(spec.ys)
+            (i, j): (x, 0.0 - y)
+            for i, x in enumerate(spec.xs)
+            for j, y in enumerate(spec.ys)  # 0.0 - 0.0 is not -0.0
         }
         self.streets: dict[Node, list[Vec]] = {n: [] for n in self.position}
         for i, j in self.position:
@@ -224,6 +226,8 @@ def _centre_marks(spec: TownSpec, length: float) -> list[xodr.RoadMark]:
     if spec.lanes_per_direction > 1:
         return [_mark(xodr.RoadMarkType.solid_solid, yellow)]
     solid = SOLID_CENTRE_BEFORE_JUNCTION_M
+    if length <= 3 * solid:
+        return [_mark(xodr.RoadMarkType.solid, yellow)]
     return [
         _mark(xodr.RoadMarkType.solid, yellow),
         _mark(xodr.RoadMarkType.broken, yellow, solid),

@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import os
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +24,8 @@ def cache_key(data: bytes) -> str:
     return hashlib.sha256(f"vlmrl-lanegraph-v{FORMAT_VERSION}\n".encode() + data).hexdigest()
 
 
-def cache_path(data: bytes) -> Path:
-    return cache_dir() / f"{cache_key(data)}.npz"
+def cache_path(data: bytes, directory: Path | None = None) -> Path:
+    return (directory or cache_dir()) / f"{cache_key(data)}.npz"
 
 
 def read_cached(path: Path) -> dict[str, np.ndarray] | None:
@@ -32,7 +33,7 @@ def read_cached(path: Path) -> dict[str, np.ndarray] | None:
     try:
         with np.load(path, allow_pickle=False) as archive:
             return {name: archive[name] for name in archive.files}
-    except (OSError, ValueError, EOFError):
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
         return None
 
 

@@ -15,6 +15,7 @@ from vlmrl.maps.source import MapSource
 from vlmrl.maps.spawn import derive_spawn_points
 
 SAMPLE_STEP_M = 0.5  # OpenDRIVE s step at which CARLA is asked for lane centre points
+LANE_SCAN_STEP_M = 5.0  # step of the waypoint scan that finds every driving lane
 MAX_POINT_SPACING_M = 1.0  # the stored polylines are resampled to at most this spacing
 SECTION_END_EPS_M = 1e-3  # CARLA returns no waypoint exactly at a section's end, so stay this far inside
 TURN_THRESHOLD_DEG = 35.0  # heading change through a connector above which it is a LEFT/RIGHT turn
@@ -30,14 +31,11 @@ def compile_lane_graph(source: MapSource) -> LaneGraph:
     sections = _section_bounds(source.opendrive_root())
     cmap = carla.Map(source.name, source.text())
     topology = cmap.get_topology()
-    start_waypoints: dict[LaneKey, object] = {}
-    for entry, _ in topology:
-        start_waypoints.setdefault(_key(entry), entry)
-    sampled = {}
-    for key, entry in start_waypoints.items():
-        lane = _sample_lane(cmap, key, sections)
-        if lane is not None:
-            sampled[key] = (entry, lane)
+    # The topology misses dead-end lanes CARLA cannot place an end waypoint on; the waypoint scan finds them.
+    candidates = {_key(w) for w in cmap.generate_waypoints(LANE_SCAN_STEP_M)} | {_key(a) for a, _ in topology}
+    sampled = {
+        key: lane for key in sorted(candidates) if (lane := _sample_lane(cmap, key, sections)) is not None
+    }
     if not sampled:
         raise UserError(f"map {source.path} has no driving lanes: give an OpenDRIVE file with driving lanes")
     keys = list(sampled)
@@ -47,11 +45,9 @@ def compile_lane_graph(source: MapSource) -> LaneGraph:
         a, b = index.get(_key(entry)), index.get(_key(exit_))
         if a is not None and b is not None and a != b and b not in successors[a]:
             successors[a].append(b)
-    arrays = _lane_arrays(cmap, keys, sampled, sections)
-    arrays.update(_neighbor_arrays(cmap, keys, index, sections))
-    arrays["successor_start"] = np.concatenate([[0], np.cumsum([len(s) for s in successors])]).astype(
-        np.int64
-    )
+    arrays = _lane_arrays(keys, sampled)
+    arrays.update(_neighbor_arrays(keys, sampled, index))
+    arrays["successor_start"] = np.cumsum([0] + [len(s) for s in successors], dtype=np.int64)
     arrays["successor_index"] = np.array([j for s in successors for j in s], dtype=np.int64)
     arrays.update(_signal_arrays(cmap, keys, sections))
     arrays["conflicts"] = junction_conflicts(
@@ -95,8 +91,9 @@ def _lane_s_range(key: LaneKey, sections) -> tuple[float, float] | None:
     return (s0, s1) if key[2] < 0 else (s1, s0)
 
 
-def _sample_lane(cmap, key: LaneKey, sections) -> dict[str, np.ndarray] | None:
-    """Lane centre x, y, yaw, width sampled every SAMPLE_STEP_M of s, resampled to <= 1 m arc spacing."""
+def _sample_lane(cmap, key: LaneKey, sections) -> dict | None:
+    """Lane centre x, y, yaw, width sampled every SAMPLE_STEP_M of s, resampled to <= 1 m arc spacing,
+    plus the waypoint at the lane's middle (for markings, junction and lane-change facts)."""
     s_range = _lane_s_range(key, sections)
     if s_range is None:
         return None
@@ -107,7 +104,8 @@ def _sample_lane(cmap, key: LaneKey, sections) -> dict[str, np.ndarray] | None:
         if wp is not None and wp.section_id == key[1]:
             loc, yaw_deg = wp.transform.location, wp.transform.rotation.yaw
             rows.append((loc.x, loc.y, math.radians(yaw_deg), wp.lane_width))
-    if len(rows) < 2:
+    mid = cmap.get_waypoint_xodr(key[0], key[2], float(sum(s_range) / 2))
+    if len(rows) < 2 or mid is None:
         return None
     raw = np.array(rows)
     arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(raw[:, :2], axis=0), axis=1))])
@@ -122,27 +120,22 @@ def _sample_lane(cmap, key: LaneKey, sections) -> dict[str, np.ndarray] | None:
         "turn_deg": math.degrees(yaw[-1] - yaw[0]),
         "s": s,
         "width": np.interp(s, arc, raw[:, 3]),
+        "mid": mid,
     }
 
 
-def _mid_waypoint(cmap, key: LaneKey, sections):
-    s_range = _lane_s_range(key, sections)
-    return cmap.get_waypoint_xodr(key[0], key[2], float(sum(s_range) / 2))
-
-
-def _lane_arrays(cmap, keys, sampled, sections) -> dict[str, np.ndarray]:
-    lanes = [sampled[key][1] for key in keys]
+def _lane_arrays(keys: list[LaneKey], sampled: dict) -> dict[str, np.ndarray]:
+    lanes = [sampled[key] for key in keys]
     counts = np.array([len(lane["s"]) for lane in lanes])
     junction, left, right, option = [], [], [], []
-    for key in keys:
-        entry, lane = sampled[key]
-        junction.append(entry.junction_id if entry.is_junction else -1)
-        mid = _mid_waypoint(cmap, key, sections) or entry
-        left.append(MarkingType[mid.left_lane_marking.type.name])
-        right.append(MarkingType[mid.right_lane_marking.type.name])
-        option.append(_connector_option(lane["turn_deg"]) if entry.is_junction else RoadOption.LANEFOLLOW)
+    for lane in lanes:
+        mid = lane["mid"]
+        junction.append(mid.junction_id if mid.is_junction else -1)
+        left.append(_marking(mid.left_lane_marking))
+        right.append(_marking(mid.right_lane_marking))
+        option.append(_connector_option(lane["turn_deg"]) if mid.is_junction else RoadOption.LANEFOLLOW)
     return {
-        "lane_start": np.concatenate([[0], np.cumsum(counts)]).astype(np.int64),
+        "lane_start": np.cumsum(np.concatenate([[0], counts]), dtype=np.int64),
         "points": np.concatenate([lane["points"] for lane in lanes]),
         "point_yaw": np.concatenate([lane["yaw"] for lane in lanes]),
         "point_s": np.concatenate([lane["s"] for lane in lanes]),
@@ -159,6 +152,11 @@ def _lane_arrays(cmap, keys, sampled, sections) -> dict[str, np.ndarray]:
     }
 
 
+def _marking(marking) -> MarkingType:
+    """CARLA gives no marking object where the file defines no road mark."""
+    return MarkingType.NONE if marking is None else MarkingType[marking.type.name]
+
+
 def _connector_option(turn_deg: float) -> RoadOption:
     """Heading change through a junction connector -> LEFT / RIGHT / STRAIGHT (yaw grows turning right)."""
     if turn_deg > TURN_THRESHOLD_DEG:
@@ -168,22 +166,21 @@ def _connector_option(turn_deg: float) -> RoadOption:
     return RoadOption.STRAIGHT
 
 
-def _neighbor_arrays(cmap, keys, index, sections) -> dict[str, np.ndarray]:
+def _neighbor_arrays(keys: list[LaneKey], sampled: dict, index: dict[LaneKey, int]) -> dict[str, np.ndarray]:
     """Same-direction lanes beside each lane (outside junctions) where CARLA's lane-change rule allows it."""
     import carla
 
     left = np.full(len(keys), -1, dtype=np.int64)
     right = np.full(len(keys), -1, dtype=np.int64)
     for i, key in enumerate(keys):
-        mid = _mid_waypoint(cmap, key, sections)
-        if mid is None or mid.is_junction:
+        mid = sampled[key]["mid"]
+        if mid.is_junction:
             continue
-        allowed = mid.lane_change
         for side, getter, target in (
             (carla.LaneChange.Left, mid.get_left_lane, left),
             (carla.LaneChange.Right, mid.get_right_lane, right),
         ):
-            if not (allowed & side):
+            if not (mid.lane_change & side):
                 continue
             other = getter()
             j = index.get(_key(other)) if other is not None else None
@@ -192,27 +189,29 @@ def _neighbor_arrays(cmap, keys, index, sections) -> dict[str, np.ndarray]:
     return {"left_neighbor": left, "right_neighbor": right}
 
 
-def _signal_arrays(cmap, keys, sections) -> dict[str, np.ndarray]:
+def _signal_arrays(cmap, keys: list[LaneKey], sections) -> dict[str, np.ndarray]:
     """Traffic lights (one per OpenDRIVE signal id) and the lanes whose entry each one controls."""
-    lights: dict[str, tuple[float, float, float]] = {}
+    lanes_of_road: dict[int, list[int]] = {}
+    for lane, key in enumerate(keys):
+        lanes_of_road.setdefault(key[0], []).append(lane)
+    lights: dict[str, int] = {}
+    poses: list[tuple[float, float, float]] = []
     controlled: set[tuple[int, int]] = set()
-    order: list[str] = []
     for landmark in cmap.get_all_landmarks():
         if landmark.type != TRAFFIC_LIGHT_TYPE:
             continue
         if landmark.id not in lights:
             t = landmark.transform
-            lights[landmark.id] = (t.location.x, t.location.y, t.rotation.yaw)
-            order.append(landmark.id)
-        signal = order.index(landmark.id)
-        for lane, key in enumerate(keys):
-            s0, s1 = sections[key[:2]]
-            if key[0] != landmark.road_id or not (s0 - 1e-6 <= landmark.s <= s1 + 1e-6):
-                continue
-            if any(lo <= key[2] <= hi for lo, hi in landmark.get_lane_validities()):
-                controlled.add((signal, lane))
+            lights[landmark.id] = len(poses)
+            poses.append((t.location.x, t.location.y, t.rotation.yaw))
+        validities = landmark.get_lane_validities()
+        for lane in lanes_of_road.get(landmark.road_id, []):
+            road, section, lane_id = keys[lane]
+            s0, s1 = sections[(road, section)]
+            if s0 - 1e-6 <= landmark.s <= s1 + 1e-6 and any(lo <= lane_id <= hi for lo, hi in validities):
+                controlled.add((lights[landmark.id], lane))
     return {
-        "signals": np.array([lights[i] for i in order], dtype=np.float64).reshape(-1, 3),
-        "signal_ids": np.array(order, dtype=str),
+        "signals": np.array(poses, dtype=np.float64).reshape(-1, 3),
+        "signal_ids": np.array(list(lights), dtype=str),
         "signal_lanes": np.array(sorted(controlled), dtype=np.int64).reshape(-1, 2),
     }

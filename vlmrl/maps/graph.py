@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 from functools import cached_property
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 # Neighbour counts tried in turn, when a heading is given, to find the nearest point whose lane agrees with it.
 NEAREST_CANDIDATES = (16, 64, 256)
@@ -86,7 +85,10 @@ class LaneGraph:
         return float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])
 
     @cached_property
-    def _tree(self) -> cKDTree:
+    def _tree(self):
+        """k-d tree over all lane points, built on first use (scipy is imported only then)."""
+        from scipy.spatial import cKDTree
+
         return cKDTree(self.points)
 
     def lane_points(self, lane: int) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 from vlmrl.maps.cache import cache_path, read_cached, write_cached
@@ -9,10 +10,12 @@ from vlmrl.maps.graph import LaneGraph
 from vlmrl.maps.source import resolve_map
 
 
-def load_map(name_or_path: str | Path, *, use_cache: bool = True) -> LaneGraph:
-    """A shipped town name or any .xodr path -> its LaneGraph (compiled once, then cached on disk)."""
+def load_map(name_or_path: str | Path, *, use_cache: bool = True, cache_dir: Path | None = None) -> LaneGraph:
+    """A shipped town name or any .xodr path -> its LaneGraph (compiled once, then cached on disk).
+
+    `cache_dir` defaults to $VLMRL_CACHE_DIR or ~/.cache/vlmrl/maps; `use_cache=False` always compiles."""
     source = resolve_map(name_or_path)
-    path = cache_path(source.data)
+    path = cache_path(source.data, cache_dir)
     if use_cache:
         arrays = read_cached(path)
         if arrays is not None:
@@ -24,5 +27,8 @@ def load_map(name_or_path: str | Path, *, use_cache: bool = True) -> LaneGraph:
 
     graph = compile_lane_graph(source)
     if use_cache:
-        write_cached(path, graph.arrays())
+        try:
+            write_cached(path, graph.arrays())
+        except OSError as exc:
+            warnings.warn(f"could not cache the compiled map in {path.parent}: {exc}", stacklevel=2)
     return graph

@@ -1,1 +1,5 @@
+"""vlmrl: safe-driving RL with vision-language-model rewards. Importing it registers `vlmrl/Driving-v0`."""
 
+import gymnasium
+
+gymnasium.register(id="vlmrl/Driving-v0", entry_point="vlmrl.envs.factory:make_env")

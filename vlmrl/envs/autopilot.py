@@ -1,0 +1,210 @@
+"""A reference driver for the ego: pure pursuit on the route, IDM speed, and yielding before junctions.
+
+It reads the env's route and world snapshot (not the observation), so it is a privileged expert for
+tests, demos and baselines. Speed: IDM toward a cruise speed lowered ahead of curves, following the
+nearest vehicle on the route ahead. Junctions: the ego waits at the entry while a vehicle stands on, or
+approaches, a connector whose path conflicts with the ego's (the embedded traffic grants crossings
+first come, first served and never stops a vehicle already granted), then goes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vlmrl.envs.route import wrap_angle
+
+CURVE_WINDOW_M = 2.0
+QUEUE_HEAD_M = 8.0  # a stopped vehicle this close to a conflicting junction may be granted any moment
+
+
+@dataclass(frozen=True)
+class AutopilotParams:
+    cruise_kmh: float = 25.0
+    max_lateral_accel_ms2: float = 2.0  # curve speed = sqrt(a_lat / curvature)
+    lookahead_min_m: float = 3.5  # pure pursuit lookahead = clip(min + gain * v, min, max)
+    lookahead_gain_s: float = 0.45
+    lookahead_max_m: float = 10.0
+    wheelbase_m: float = 2.875  # a mid-size sedan (the embedded sim's ego; CARLA's Model 3 is 2.875 m)
+    max_steer_deg: float = 35.0  # road-wheel angle at full lock
+    steer_smoothing: float = (
+        0.75  # the world's steering filter, inverted so the applied steer follows the target
+    )
+    accel_per_throttle_ms2: float = 4.0  # pedal -> acceleration, roughly the sim car's
+    decel_per_brake_ms2: float = 8.0
+    idm_accel_ms2: float = 2.0
+    idm_decel_ms2: float = 3.0
+    time_headway_s: float = 1.2
+    jam_gap_m: float = 3.0
+    path_margin_m: float = 0.4  # extra half-width of the ego's corridor when looking for vehicles on the path
+    look_ahead_m: float = 40.0  # how far along the route vehicles and curves are considered
+    junction_watch_m: float = (
+        40.0  # vehicles this close (along their lane) to a conflicting connector are waited for
+    )
+    stop_line_margin_m: float = 1.0  # the ego stops this far before a junction it must wait at
+
+
+class Autopilot:
+    """Callable policy: `autopilot(env) -> action` for a DrivingEnv (or a wrapper of one)."""
+
+    def __init__(self, params: AutopilotParams | None = None) -> None:
+        self.params = params or AutopilotParams()
+        self._graph = None
+        self._plan = None
+
+    def __call__(self, env) -> np.ndarray:
+        core = env.unwrapped
+        if core.graph is not self._graph:
+            self._prepare_graph(core.graph)
+        if core.plan is not self._plan:
+            self._prepare_route(core.plan)
+        snap = core.snapshot
+        tracker = core.tracker
+        speed = float(snap.ego_speed_ms)
+        ego_xy = np.asarray(snap.ego_xy, dtype=np.float64)
+        yaw = float(snap.ego_yaw_rad)
+        steer = self._steer(tracker, ego_xy, yaw, speed, float(snap.ego_control.steer))
+        accel = self._accel(snap, tracker.projection.progress_m, ego_xy, yaw, speed)
+        if accel >= 0.0:
+            resist = 0.3 + 5e-4 * speed * speed
+            pedal = (accel + resist) / (self.params.accel_per_throttle_ms2 * max(1.0 - speed / 50.0, 0.2))
+        else:
+            pedal = accel / self.params.decel_per_brake_ms2
+        return np.array([steer, np.clip(pedal, -1.0, 1.0)], dtype=np.float32)
+
+    # ------------------------------------------------------------------ per map / per route tables
+    def _prepare_graph(self, graph) -> None:
+        self._graph = graph
+        n = graph.n_lanes
+        self._conflict = np.zeros((n, n), dtype=bool)
+        if len(graph.conflicts):
+            self._conflict[graph.conflicts[:, 0], graph.conflicts[:, 1]] = True
+            self._conflict[graph.conflicts[:, 1], graph.conflicts[:, 0]] = True
+        self._is_connector = np.asarray(graph.lane_junction) >= 0
+
+    def _prepare_route(self, plan) -> None:
+        """Curve speed limit and connector entries along the new route."""
+        self._plan = plan
+        xy = plan.waypoints
+        seg = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+        self._route_s = np.concatenate([[0.0], np.cumsum(seg)])
+        yaw = np.unwrap(plan.yaw_rad)
+        s = self._route_s
+        ahead = np.interp(s + CURVE_WINDOW_M, s, yaw)
+        behind = np.interp(s - CURVE_WINDOW_M, s, yaw)
+        span = np.interp(s + CURVE_WINDOW_M, s, s) - np.interp(s - CURVE_WINDOW_M, s, s)
+        curvature = np.abs(ahead - behind) / np.maximum(span, 0.5)
+        cruise = self.params.cruise_kmh / 3.6
+        self._curve_speed = np.minimum(
+            np.sqrt(self.params.max_lateral_accel_ms2 / np.maximum(curvature, 1e-6)), cruise
+        )
+        on_connector = self._is_connector[plan.lanes]
+        entries = np.flatnonzero(on_connector & ~np.concatenate([[False], on_connector[:-1]]))
+        self._crossings = []
+        for first in entries:
+            last = first
+            while last + 1 < len(on_connector) and on_connector[last + 1]:
+                last += 1
+            lanes = np.unique(plan.lanes[first : last + 1])
+            self._crossings.append((float(s[first]), float(s[last]), lanes))
+
+    # ------------------------------------------------------------------ steering
+    def _steer(self, tracker, ego_xy: np.ndarray, yaw: float, speed: float, applied: float) -> float:
+        p = self.params
+        rear = ego_xy - 0.5 * p.wheelbase_m * np.array([np.cos(yaw), np.sin(yaw)])
+        lookahead = float(
+            np.clip(p.lookahead_min_m + p.lookahead_gain_s * speed, p.lookahead_min_m, p.lookahead_max_m)
+        )
+        target = tracker.point_at(lookahead)
+        to_target = target - rear
+        alpha = wrap_angle(np.arctan2(to_target[1], to_target[0]) - yaw)
+        distance = max(float(np.linalg.norm(to_target)), 1.0)
+        wheel = np.arctan(2.0 * p.wheelbase_m * np.sin(alpha) / distance)
+        desired = float(np.clip(wheel / np.radians(p.max_steer_deg), -1.0, 1.0))
+        command = (desired - p.steer_smoothing * applied) / (1.0 - p.steer_smoothing)
+        return float(np.clip(command, -1.0, 1.0))
+
+    # ------------------------------------------------------------------ speed
+    def _accel(self, snap, progress_m: float, ego_xy: np.ndarray, yaw: float, speed: float) -> float:
+        p = self.params
+        s = self._route_s
+        window = (s >= progress_m) & (s <= progress_m + p.look_ahead_m)
+        reachable = np.sqrt(self._curve_speed[window] ** 2 + 2.0 * p.idm_decel_ms2 * (s[window] - progress_m))
+        desired = float(min(reachable.min(), p.cruise_kmh / 3.6)) if window.any() else p.cruise_kmh / 3.6
+        gap, lead_speed = self._leader(snap, progress_m, window)
+        line = self._stop_line(snap, progress_m)
+        half_length = float(snap.ego_extent[0])
+        if line is not None and line - half_length < gap:
+            gap, lead_speed = line - half_length, 0.0
+        free = 1.0 - (speed / max(desired, 0.1)) ** 4
+        if not np.isfinite(gap):
+            return p.idm_accel_ms2 * free
+        root = 2.0 * np.sqrt(p.idm_accel_ms2 * p.idm_decel_ms2)
+        wanted = p.jam_gap_m + max(0.0, speed * p.time_headway_s + speed * (speed - lead_speed) / root)
+        return p.idm_accel_ms2 * (free - (wanted / max(gap, 0.1)) ** 2)
+
+    def _leader(self, snap, progress_m: float, window: np.ndarray) -> tuple[float, float]:
+        """Bumper gap (m, along the route) and speed of the nearest vehicle standing on the route ahead."""
+        if len(snap.actor_xy) == 0 or not window.any():
+            return np.inf, 0.0
+        route = self._plan.waypoints[window]
+        route_s = self._route_s[window]
+        actors = np.asarray(snap.actor_xy, dtype=np.float64)
+        extent = np.asarray(snap.actor_extent, dtype=np.float64)
+        near = (
+            np.linalg.norm(actors - np.asarray(snap.ego_xy)[None], axis=1) < self.params.look_ahead_m + 10.0
+        )
+        if not near.any():
+            return np.inf, 0.0
+        idx = np.flatnonzero(near)
+        dist = np.linalg.norm(actors[idx, None, :] - route[None, :, :], axis=2)  # (A, W)
+        closest = np.argmin(dist, axis=1)
+        lateral = dist[np.arange(len(idx)), closest]
+        corridor = float(snap.ego_extent[1]) + extent[idx, 1] + self.params.path_margin_m
+        on_path = lateral < corridor + 0.5 * extent[idx, 0] * (
+            lateral > corridor
+        )  # crossing boxes reach further
+        on_path &= route_s[closest] > progress_m
+        if not on_path.any():
+            return np.inf, 0.0
+        gaps = route_s[closest] - progress_m - extent[idx, 0] - float(snap.ego_extent[0])
+        gaps = np.where(on_path, gaps, np.inf)
+        k = int(np.argmin(gaps))
+        yaw_rel = np.asarray(snap.actor_yaw_rad)[idx[k]] - self._plan.yaw_rad[window][closest[k]]
+        lead_speed = max(float(np.asarray(snap.actor_speed_ms)[idx[k]] * np.cos(yaw_rel)), 0.0)
+        return max(float(gaps[k]), 0.0), lead_speed
+
+    def _stop_line(self, snap, progress_m: float) -> float | None:
+        """Route distance from the ego's centre to the next junction entry it must wait at, or None."""
+        p = self.params
+        for start, stop, lanes in self._crossings:
+            if stop < progress_m:
+                continue
+            front = progress_m + float(snap.ego_extent[0])
+            if start - front > p.look_ahead_m:
+                return None
+            if front > start - 0.5:  # already entering or inside: committed
+                return None
+            if self._crossing_busy(snap, lanes):
+                return start - progress_m - p.stop_line_margin_m
+            return None
+        return None
+
+    def _crossing_busy(self, snap, lanes: np.ndarray) -> bool:
+        """Whether a vehicle is on, or about to take, a connector conflicting with the ego's `lanes`."""
+        if len(snap.actor_xy) == 0:
+            return False
+        conflicting = self._conflict[lanes].any(axis=0)
+        graph = self._graph
+        found = graph.nearest(np.asarray(snap.actor_xy, dtype=np.float64), np.asarray(snap.actor_yaw_rad))
+        moving = np.asarray(snap.actor_speed_ms) > 0.3
+        for lane, s, is_moving in zip(found.lane, found.s, moving, strict=True):
+            if conflicting[lane]:
+                return True
+            remaining = graph.lane_length_m[lane] - s
+            if remaining > (self.params.junction_watch_m if is_moving else QUEUE_HEAD_M):
+                continue
+            if any(conflicting[nxt] for nxt in graph.successors[lane]):
+                return True
+        return False

@@ -1,0 +1,403 @@
+"""DrivingEnv: the gymnasium environment over any World (embedded simulator or CARLA server).
+
+The env owns routes, observations, the DrivingState and termination; the world only moves vehicles.
+Training (default): random spawn-point pairs -> A* route; a finished route chains a new one from where
+the ego is (no teleport); the episode is truncated once 3,000 m have been driven. Evaluation
+(`eval_mode=True`): the map's 10 fixed routes in order; the episode ends at the route's end.
+
+Termination (the paper, Sec. 5.1, and the reference): collision (a vehicle, or a static object /
+leaving the drivable area); more than 3 m from the route's lane centre (training); slower than
+1 km/h for 90 s; above `max_speed_kmh` if set (training; off by default, the paper has none);
+the route's end (evaluation). Success = the final waypoint reached within 5 m. Reaching the distance
+budget is a truncation (the task has no natural end there), every other end is a termination.
+
+Actions: (steer, throttle/brake) in [-1, 1]^2, values outside are clipped to the box; a NaN or
+infinite action raises ValueError before anything moves (it would silently corrupt the world).
+The env's own reward is `reward_fn(state)` when given, else 0: rewards are computed from
+`info["state"]` by the reward room (or written back by the labeller).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from vlmrl.envs.eval_routes import eval_routes
+from vlmrl.envs.route import N_WAYPOINTS, RouteTracker, to_ego_frame, wrap_angle
+from vlmrl.envs.spaces import action_space, observation_space, state_vector, waypoint_array
+from vlmrl.envs.state import CollisionKind, DrivingState, Termination
+from vlmrl.errors import UserError
+from vlmrl.maps import RoutePlan, plan_route
+from vlmrl.render.bev import BEV_SPEC, HISTORY_STEPS, ROUTE_BEHIND_POINTS, BevRenderer, VehicleHistory
+from vlmrl.render.frame import FRAME_SPEC, FrameRenderer
+from vlmrl.render.geometry import ViewSpec, box_corners
+
+TRAFFIC_DENSITIES = {"empty": 0, "regular": 20, "dense": 40}
+MIN_ROUTE_M = 30.0  # shorter plans are redrawn
+ROUTE_ATTEMPTS = 50
+LATERAL_HISTORY = 30
+FRONT_DISTANCE_CAP_M = 20.0
+ROUTE_DRAW_AHEAD = 80  # waypoints ahead passed to the BEV (more than its reach)
+
+
+@dataclass
+class Control:
+    """A world control (the fields of the World protocol's VehicleControl; worlds read them by name)."""
+
+    steer: float
+    throttle: float
+    brake: float
+
+
+def traffic_count(traffic: str | int) -> int:
+    """Number of background vehicles for a density name (empty/regular/dense) or a count."""
+    if isinstance(traffic, bool):
+        raise UserError(
+            f"unknown traffic density {traffic!r}: use one of {', '.join(TRAFFIC_DENSITIES)} or a count"
+        )
+    if isinstance(traffic, int | np.integer):
+        if traffic < 0:
+            raise UserError(f"traffic count must be >= 0, got {traffic}")
+        return int(traffic)
+    if traffic not in TRAFFIC_DENSITIES:
+        raise UserError(f"unknown traffic density {traffic!r}: use one of {', '.join(TRAFFIC_DENSITIES)}")
+    return TRAFFIC_DENSITIES[traffic]
+
+
+def parse_action(action: Any) -> tuple[float, float]:
+    """(steer, pedal) clipped to [-1, 1]; ValueError for a wrong shape, NaN or infinity."""
+    values = np.asarray(action, dtype=np.float64).reshape(-1)
+    if values.shape != (2,):
+        raise ValueError(f"action must have 2 values (steer, throttle/brake), got shape {np.shape(action)}")
+    if not np.all(np.isfinite(values)):
+        raise ValueError(f"action must be finite, got {values.tolist()}")
+    steer, pedal = np.clip(values, -1.0, 1.0)
+    return float(steer), float(pedal)
+
+
+class DrivingEnv(gym.Env):
+    """Route-following driving in traffic; observation Dict(bev, state, waypoints), info["state"] a DrivingState."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 15}
+
+    def __init__(
+        self,
+        world,
+        *,
+        traffic: str | int = "regular",
+        eval_mode: bool = False,
+        routes: str | None = None,
+        seed: int | None = None,
+        render_mode: str | None = None,
+        max_distance_m: float = 3000.0,
+        max_lateral_offset_m: float = 3.0,
+        max_speed_kmh: float | None = None,
+        stall_speed_kmh: float = 1.0,
+        stall_time_s: float = 90.0,
+        success_radius_m: float = 5.0,
+        reward_fn: Callable[[DrivingState], float] | None = None,
+        bev_spec: ViewSpec = BEV_SPEC,
+        frame_spec: ViewSpec = FRAME_SPEC,
+    ) -> None:
+        if render_mode not in (None, "rgb_array"):
+            raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or leave it unset")
+        routes = routes or ("eval" if eval_mode else "random")
+        if routes not in ("eval", "random"):
+            raise UserError(f"unknown route source {routes!r}: use 'eval' or 'random'")
+        self.world = world
+        self.graph = world.graph
+        self.n_vehicles = traffic_count(traffic)
+        self.eval_mode = eval_mode
+        self.route_source = routes
+        self.render_mode = render_mode
+        self.max_distance_m = max_distance_m
+        self.max_lateral_offset_m = max_lateral_offset_m
+        self.max_speed_kmh = max_speed_kmh
+        self.stall_speed_kmh = stall_speed_kmh
+        self.stall_steps = int(round(stall_time_s / world.dt))
+        self.success_radius_m = success_radius_m
+        self.reward_fn = reward_fn
+        self.bev = BevRenderer(self.graph, bev_spec)
+        self.frame_renderer = FrameRenderer(self.graph, frame_spec)
+        self.history = VehicleHistory()
+        self.action_space = action_space()
+        self.observation_space = observation_space(self.bev.shape, N_WAYPOINTS)
+        if len(self.graph.spawn_points) < 2:
+            raise UserError(
+                f"map {self.graph.name!r} has fewer than two spawn points: no route can be planned"
+            )
+        self._pending_seed = seed  # used by the first reset() that is given no seed
+        self._eval_cursor = 0
+        self.snapshot = None
+        self.tracker: RouteTracker | None = None
+        self.plan: RoutePlan | None = None
+        self.route_pair: tuple[int, int] | None = None
+        self._frame: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ episode control
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if seed is None:
+            seed, self._pending_seed = self._pending_seed, None
+        super().reset(seed=seed)
+        options = options or {}
+        self.world.reset(int(self.np_random.integers(2**31 - 1)))
+        start, goal = self._first_route(options)
+        self._start_route(plan_route(self.graph, start, goal), (start, goal))
+        x, y, yaw_deg = self.graph.spawn_points[start]
+        self.world.spawn_ego(float(x), float(y), float(yaw_deg))
+        self.world.set_traffic(self.n_vehicles)
+        self.snapshot = self.world.step(Control(0.0, 0.0, 1.0))
+        self.history.clear()
+        self._distance_m = 0.0
+        self._routes_done = 0
+        self._stalled_steps = 0
+        self._steer_count = 0
+        self._steer_sum = 0.0
+        self._steer_sq_sum = 0.0
+        self._prev_xy = np.array(self.snapshot.ego_xy, dtype=np.float64)
+        self._record(self.snapshot)
+        self.state = self._driving_state(
+            distance_step=0.0, collision=None, success=False, termination=Termination.NONE
+        )
+        return self._observation(), self._info(done=False)
+
+    def _first_route(self, options: dict) -> tuple[int, int]:
+        """(start, goal) spawn indices: options["route"], the next eval route, or a random reachable pair."""
+        if "route" in options:
+            start, goal = (int(i) for i in options["route"])
+            self._check_spawn(start, "start")
+            self._check_spawn(goal, "goal")
+            return start, goal
+        if self.route_source == "eval":
+            routes = eval_routes(self.graph)
+            index = int(options.get("route_index", self._eval_cursor))
+            if not 0 <= index < len(routes):
+                raise UserError(
+                    f"eval route index {index} out of range: map {self.graph.name!r} has 0..{len(routes) - 1}"
+                )
+            self._eval_cursor = (index + 1) % len(routes)
+            return routes[index]
+        n = len(self.graph.spawn_points)
+        for _ in range(ROUTE_ATTEMPTS):
+            start, goal = (int(i) for i in self.np_random.choice(n, 2, replace=False))
+            try:
+                if plan_route(self.graph, start, goal).length_m >= MIN_ROUTE_M:
+                    return start, goal
+            except UserError:
+                continue
+        raise UserError(
+            f"map {self.graph.name!r}: found no route of at least {MIN_ROUTE_M:.0f} m between spawn points"
+        )
+
+    def _check_spawn(self, index: int, role: str) -> None:
+        n = len(self.graph.spawn_points)
+        if not 0 <= index < n:
+            raise UserError(
+                f"{role} spawn point {index} is out of range: map {self.graph.name!r} has 0..{n - 1}"
+            )
+
+    def _start_route(self, plan: RoutePlan, pair: tuple[int | None, int]) -> None:
+        self.plan = plan
+        self.route_pair = pair
+        self.tracker = RouteTracker(plan.waypoints, plan.yaw_rad)
+        self._lateral_history: deque[float] = deque(maxlen=LATERAL_HISTORY)
+
+    def _chain_route(self) -> bool:
+        """Plan a new route from the ego's pose to a random spawn point; False if none could be planned."""
+        pose = (
+            float(self.snapshot.ego_xy[0]),
+            float(self.snapshot.ego_xy[1]),
+            float(np.degrees(self.snapshot.ego_yaw_rad)),
+        )
+        n = len(self.graph.spawn_points)
+        for _ in range(ROUTE_ATTEMPTS):
+            goal = int(self.np_random.integers(n))
+            try:
+                plan = plan_route(self.graph, pose, goal)
+            except UserError:
+                continue
+            if plan.length_m >= MIN_ROUTE_M:
+                self._start_route(plan, (None, goal))
+                return True
+        return False
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, action):
+        steer, pedal = parse_action(action)
+        if self.snapshot is None:
+            raise RuntimeError("call reset() before step()")
+        control = Control(steer=steer, throttle=max(pedal, 0.0), brake=max(-pedal, 0.0))
+        self.snapshot = snap = self.world.step(control)
+        ego_xy = np.array(snap.ego_xy, dtype=np.float64)
+        distance_step = float(np.linalg.norm(ego_xy - self._prev_xy))
+        self._prev_xy = ego_xy
+        self._distance_m += distance_step
+        collision = self._ego_collision(snap)
+        self.tracker.update(ego_xy)
+        self._record(snap)
+        speed_kmh = 3.6 * float(snap.ego_speed_ms)
+        self._stalled_steps = self._stalled_steps + 1 if speed_kmh < self.stall_speed_kmh else 0
+
+        termination, success, truncated = Termination.NONE, False, False
+        route_done = self.tracker.finished
+        if route_done:
+            success = self.tracker.projection.distance_to_end_m <= self.success_radius_m
+        if collision is not None:
+            termination = Termination.COLLISION
+        elif not self.eval_mode and abs(self.tracker.projection.lateral_offset_m) > self.max_lateral_offset_m:
+            termination = Termination.OFF_ROUTE
+        elif not self.eval_mode and self.max_speed_kmh is not None and speed_kmh > self.max_speed_kmh:
+            termination = Termination.TOO_FAST
+        elif self._stalled_steps >= self.stall_steps:
+            termination = Termination.STALLED
+        elif route_done and self.eval_mode:
+            termination = Termination.ROUTE_END
+        elif self._distance_m >= self.max_distance_m:
+            termination, truncated = Termination.DISTANCE, True
+
+        self.state = self._driving_state(distance_step, collision, success, termination, truncated)
+        if route_done and termination == Termination.NONE:
+            self._routes_done += 1
+            if not self._chain_route():
+                termination, truncated = Termination.DISTANCE, True
+                self.state.termination = np.asarray(int(termination))
+        terminated = termination != Termination.NONE and not truncated
+        reward = float(self.reward_fn(self.state)) if self.reward_fn is not None else 0.0
+        return self._observation(), reward, terminated, truncated, self._info(done=terminated or truncated)
+
+    def _ego_collision(self, snap) -> tuple[int, float] | None:
+        """(CollisionKind, ego speed km/h) of this step's collision, vehicle hits first; off-road counts as STATIC."""
+        events = list(snap.collisions)
+        if events:
+            vehicle = [e for e in events if int(e.other_kind) == CollisionKind.VEHICLE]
+            event = (vehicle or events)[0]
+            return int(event.other_kind), float(event.speed_kmh)
+        if snap.off_road:
+            return int(CollisionKind.STATIC), 3.6 * float(snap.ego_speed_ms)
+        return None
+
+    # ------------------------------------------------------------------ outputs
+    def _record(self, snap) -> None:
+        """Update the per-step accumulators: vehicle history, steering statistics, lateral-offset window."""
+        projection = self.tracker.projection or self.tracker.update(np.asarray(snap.ego_xy, dtype=np.float64))
+        self._lateral_history.append(projection.lateral_offset_m)
+        steer = float(snap.ego_control.steer)
+        self._steer_count += 1
+        self._steer_sum += steer
+        self._steer_sq_sum += steer * steer
+        self._actor_corners = box_corners(snap.actor_xy, snap.actor_yaw_rad, snap.actor_extent)
+        self._ego_corners = box_corners(snap.ego_xy, snap.ego_yaw_rad, snap.ego_extent)[0]
+        self.history.push(self._actor_corners)
+        self._frame = None
+
+    def _driving_state(
+        self,
+        distance_step: float,
+        collision: tuple[int, float] | None,
+        success: bool,
+        termination: Termination,
+        truncated: bool = False,
+    ) -> DrivingState:
+        snap = self.snapshot
+        projection = self.tracker.projection
+        control = snap.ego_control
+        mean_steer = self._steer_sum / self._steer_count
+        steer_var = max(self._steer_sq_sum / self._steer_count - mean_steer**2, 0.0)
+        route_yaw = projection.route_yaw_rad
+        velocity = np.asarray(snap.ego_velocity, dtype=np.float64)
+        kind, speed_at_impact = collision if collision is not None else (int(CollisionKind.NONE), 0.0)
+        return DrivingState(
+            speed_kmh=np.asarray(3.6 * float(snap.ego_speed_ms)),
+            longitudinal_speed_ms=np.asarray(
+                float(velocity @ np.array([np.cos(route_yaw), np.sin(route_yaw)]))
+            ),
+            lateral_offset_m=np.asarray(projection.lateral_offset_m),
+            lateral_offset_std_m=np.asarray(float(np.std(self._lateral_history))),
+            heading_error_rad=np.asarray(float(wrap_angle(float(snap.ego_yaw_rad) - route_yaw))),
+            steer=np.asarray(float(control.steer)),
+            throttle=np.asarray(float(control.throttle)),
+            brake=np.asarray(float(control.brake)),
+            steer_std_episode=np.asarray(float(np.sqrt(steer_var))),
+            front_distance_m=np.asarray(self._front_distance(snap)),
+            collided=np.asarray(collision is not None),
+            collision_kind=np.asarray(kind, dtype=np.int64),
+            collision_speed_kmh=np.asarray(speed_at_impact),
+            distance_step_m=np.asarray(distance_step),
+            distance_driven_m=np.asarray(self._distance_m),
+            route_progress=np.asarray(self.tracker.progress),
+            routes_completed=np.asarray(self._routes_done + self.tracker.progress),
+            success=np.asarray(success),
+            terminal=np.asarray(termination != Termination.NONE and not truncated),
+            termination=np.asarray(int(termination), dtype=np.int64),
+        )
+
+    def _front_distance(self, snap) -> float:
+        """Free distance ahead of the ego's front along its heading to the nearest vehicle in its corridor (<= 20 m)."""
+        if len(snap.actor_xy) == 0:
+            return FRONT_DISTANCE_CAP_M
+        local = to_ego_frame(
+            np.asarray(snap.actor_xy, dtype=np.float64), np.asarray(snap.ego_xy), float(snap.ego_yaw_rad)
+        )
+        extent = np.asarray(snap.actor_extent, dtype=np.float64)
+        reach = np.max(extent, axis=1)
+        ego_half_length, ego_half_width = (float(v) for v in snap.ego_extent)
+        in_corridor = (np.abs(local[:, 1]) < ego_half_width + reach) & (local[:, 0] > 0)
+        if not in_corridor.any():
+            return FRONT_DISTANCE_CAP_M
+        gap = np.min(local[in_corridor, 0] - reach[in_corridor]) - ego_half_length
+        return float(np.clip(gap, 0.0, FRONT_DISTANCE_CAP_M))
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        snap = self.snapshot
+        ego_xy = np.array(snap.ego_xy, dtype=np.float64)
+        yaw = float(snap.ego_yaw_rad)
+        vehicles = [self.history.back(k) for k in HISTORY_STEPS]
+        bev = self.bev.render(
+            ego_xy,
+            yaw,
+            self._ego_corners,
+            self.tracker.window(ROUTE_BEHIND_POINTS, ROUTE_DRAW_AHEAD),
+            vehicles,
+        )
+        control = snap.ego_control
+        return {
+            "bev": bev,
+            "state": state_vector(
+                float(control.steer), float(control.throttle), float(control.brake), float(snap.ego_speed_ms)
+            ),
+            "waypoints": waypoint_array(to_ego_frame(self.tracker.ahead(N_WAYPOINTS), ego_xy, yaw)),
+        }
+
+    def _info(self, done: bool) -> dict[str, Any]:
+        info: dict[str, Any] = {"state": self.state}
+        if done:
+            info["is_success"] = bool(self.state.success)
+            info["termination"] = Termination(int(self.state.termination)).name.lower()
+        return info
+
+    def vlm_frame(self) -> np.ndarray:
+        """The RGB top-down frame (H, W, 3) uint8 of the current step, for the VLM (computed once per step)."""
+        if self.snapshot is None:
+            raise RuntimeError("call reset() before vlm_frame()")
+        if self._frame is None:
+            snap = self.snapshot
+            self._frame = self.frame_renderer.render(
+                np.asarray(snap.ego_xy, dtype=np.float64),
+                float(snap.ego_yaw_rad),
+                self._ego_corners,
+                self._actor_corners,
+            )
+        return self._frame
+
+    def render(self):
+        if self.render_mode == "rgb_array":
+            return self.vlm_frame()
+        return None
+
+    def close(self) -> None:
+        self.world.close()

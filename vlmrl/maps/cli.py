@@ -146,12 +146,9 @@ def _render(args: argparse.Namespace) -> int:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from vlmrl.maps.generate import TOWN_NAMES, generate_towns
+    from vlmrl.maps.generate import generate_towns
     from vlmrl.maps.source import TOWNS_DIR
 
-    unknown = sorted(set(args.names or []) - set(TOWN_NAMES))
-    if unknown:
-        raise UserError(f"unknown town(s) {', '.join(unknown)}: choose from {', '.join(TOWN_NAMES)}")
     for path in generate_towns(args.out or TOWNS_DIR, args.names):
         print(f"wrote {path}")
     return 0

@@ -112,14 +112,16 @@ def _sample_lane(cmap, key: LaneKey, sections) -> dict | None:
     if arc[-1] <= 0.0:
         return None
     n_segments = max(1, math.ceil(arc[-1] / MAX_POINT_SPACING_M))
-    s = np.linspace(0.0, arc[-1], n_segments + 1)
-    yaw = np.interp(s, arc, np.unwrap(raw[:, 2]))
+    along = np.linspace(0.0, arc[-1], n_segments + 1)
+    points = np.stack([np.interp(along, arc, raw[:, 0]), np.interp(along, arc, raw[:, 1])], axis=1)
+    yaw = np.interp(along, arc, np.unwrap(raw[:, 2]))
     return {
-        "points": np.stack([np.interp(s, arc, raw[:, 0]), np.interp(s, arc, raw[:, 1])], axis=1),
+        "points": points,
         "yaw": np.arctan2(np.sin(yaw), np.cos(yaw)),
         "turn_deg": math.degrees(yaw[-1] - yaw[0]),
-        "s": s,
-        "width": np.interp(s, arc, raw[:, 3]),
+        # s measures the stored polyline itself, so lane lengths equal what a route along it covers.
+        "s": np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]),
+        "width": np.interp(along, arc, raw[:, 3]),
         "mid": mid,
     }
 

@@ -162,7 +162,9 @@ def _leg_samples(graph: LaneGraph, leg: _Leg) -> tuple[np.ndarray, np.ndarray, n
         if leg.target == graph.left_neighbor[leg.lane]
         else RoadOption.CHANGELANERIGHT
     )
-    options[(u > 0.0) & (u < 1.0)] = change
+    moving = (u > 0.0) & (u < 1.0)
+    moving[:-1] |= moving[1:]  # the segment into the blend already leaves the lane centre
+    options[moving] = change
     lanes[weight >= 0.5] = leg.target
     return xy, options, lanes
 
@@ -193,8 +195,9 @@ def _assemble(graph: LaneGraph, legs: list[_Leg], cost: float) -> RoutePlan:
     if count > 1:
         tangent = np.gradient(waypoints, axis=0)
         yaw = np.arctan2(tangent[:, 1], tangent[:, 0])
-    else:
-        yaw = np.array([graph.point_yaw[graph.lane_start[legs[0].lane]]])
+    else:  # start and goal coincide
+        lane = legs[0].lane
+        yaw = np.array([graph.lane_point(lane, legs[0].f0 * graph.lane_length_m[lane])[1]])
     length = float(np.linalg.norm(np.diff(waypoints, axis=0), axis=1).sum())
     return RoutePlan(
         waypoints=waypoints,

@@ -1,0 +1,210 @@
+"""Per-lane arrays the traffic step reads: lanes resampled at a fixed spacing, curve speeds, conflicts.
+
+Everything here is computed once per map so that placing N vehicles at (lane, s) is a handful of
+vectorised look-ups (index = s / spacing) with no per-vehicle search.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SPACING_M = 0.5  # resampling step along every lane
+CURVE_WINDOW_M = 2.0  # heading change is measured over +- this distance to estimate curvature
+CONFLICT_CLEARANCE_M = 2.6  # connector centre lines closer than this cannot be used at the same time
+SHARED_START_M = 0.75  # connectors whose first points are this close start from one lane (a diverge)
+
+
+class LaneTable:
+    """Lanes of a LaneGraph resampled every SPACING_M with heading, curve speed limit and conflicts."""
+
+    def __init__(self, graph, max_lateral_accel_ms2: float = 2.0, max_speed_ms: float = 30.0) -> None:
+        self.n_lanes = len(graph.lane_length_m)
+        self.length = np.asarray(graph.lane_length_m, dtype=np.float64)
+        self.junction = np.asarray(graph.lane_junction, dtype=np.int64)
+        self.is_connector = self.junction >= 0
+        counts = np.maximum(np.ceil(self.length / SPACING_M).astype(np.int64) + 1, 2)
+        self.offset = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int64)
+        self.last_segment = counts - 2  # index of the last segment start within a lane
+        xy, yaw, cap = [], [], []
+        for lane in range(self.n_lanes):
+            lo, hi = graph.lane_start[lane], graph.lane_start[lane + 1]
+            s_src = graph.point_s[lo:hi]
+            s_new = np.minimum(np.arange(counts[lane]) * SPACING_M, self.length[lane])
+            unwrapped = np.unwrap(graph.point_yaw[lo:hi])
+            lane_yaw = np.interp(s_new, s_src, unwrapped)
+            xy.append(
+                np.stack(
+                    [
+                        np.interp(s_new, s_src, graph.points[lo:hi, 0]),
+                        np.interp(s_new, s_src, graph.points[lo:hi, 1]),
+                    ],
+                    1,
+                )
+            )
+            yaw.append(lane_yaw)
+            cap.append(_curve_speed(s_src, unwrapped, s_new, max_lateral_accel_ms2, max_speed_ms))
+        self.xy = np.concatenate(xy)
+        self.yaw = np.concatenate(yaw)
+        self.curve_speed = np.concatenate(cap)
+        self.live = _live_lanes(graph.successors, self.n_lanes)
+        self.live_successors = [[b for b in graph.successors[a] if self.live[b]] for a in range(self.n_lanes)]
+        self.conflict = self._conflict_matrix(graph)
+        # One extra all-False row/column, so that index -1 (padding in lane groups) never conflicts.
+        self.conflict_padded = np.zeros((self.n_lanes + 1, self.n_lanes + 1), dtype=bool)
+        self.conflict_padded[:-1, :-1] = self.conflict
+
+    def locate(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Index of the resampled point at or before (lane, s) and the fraction (0..1) to the next one."""
+        k = np.maximum(s, 0.0) * (1.0 / SPACING_M)
+        seg = np.minimum(k.astype(np.int64), self.last_segment[lane])
+        frac = np.minimum(k - seg, 1.0)
+        return self.offset[lane] + seg, frac
+
+    def pose(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centre-line position (...,2) and heading (...) at distance s along each lane (clamped)."""
+        idx, frac = self.locate(lane, s)
+        xy = self.xy[idx] + (self.xy[idx + 1] - self.xy[idx]) * frac[..., None]
+        yaw = self.yaw[idx] + (self.yaw[idx + 1] - self.yaw[idx]) * frac
+        return xy, yaw
+
+    def lane_xy(self, lane: int) -> np.ndarray:
+        """Resampled centre line of one lane (n,2)."""
+        return self.xy[self.offset[lane] : self.offset[lane] + self.last_segment[lane] + 2]
+
+    def _conflict_matrix(self, graph) -> np.ndarray:
+        """(L,L) bool: connectors that may not be driven at once (crossing or merging, never diverging).
+
+        The map's conflict table is the base; connectors whose centre lines come within
+        CONFLICT_CLEARANCE_M of each other away from a shared start are added, so merges and near misses
+        that the table may not list still make vehicles yield.
+        """
+        conflict = np.zeros((self.n_lanes, self.n_lanes), dtype=bool)
+        pairs = np.asarray(graph.conflicts, dtype=np.int64).reshape(-1, 2)
+        conflict[pairs[:, 0], pairs[:, 1]] = True
+        conflict[pairs[:, 1], pairs[:, 0]] = True
+        connectors = np.nonzero(self.is_connector)[0]
+        lines = {int(c): self.lane_xy(int(c)) for c in connectors}
+        boxes = np.array([[*lines[int(c)].min(0), *lines[int(c)].max(0)] for c in connectors]).reshape(-1, 4)
+        for ia, a in enumerate(connectors):
+            near = (boxes[:, 0] <= boxes[ia, 2] + CONFLICT_CLEARANCE_M) & (
+                boxes[:, 2] >= boxes[ia, 0] - CONFLICT_CLEARANCE_M
+            )
+            near &= (boxes[:, 1] <= boxes[ia, 3] + CONFLICT_CLEARANCE_M) & (
+                boxes[:, 3] >= boxes[ia, 1] - CONFLICT_CLEARANCE_M
+            )
+            for b in connectors[near]:
+                if b <= a or conflict[a, b]:
+                    continue
+                if _paths_conflict(lines[int(a)], lines[int(b)]):
+                    conflict[a, b] = conflict[b, a] = True
+        return conflict
+
+
+def _curve_speed(
+    s_src: np.ndarray, yaw: np.ndarray, s_new: np.ndarray, max_lat: float, max_speed: float
+) -> np.ndarray:
+    """Speed whose lateral acceleration on the local curvature stays below max_lat, at each s_new."""
+    ahead = np.interp(s_new + CURVE_WINDOW_M, s_src, yaw)
+    behind = np.interp(s_new - CURVE_WINDOW_M, s_src, yaw)
+    span = np.minimum(s_new + CURVE_WINDOW_M, s_src[-1]) - np.maximum(s_new - CURVE_WINDOW_M, s_src[0])
+    curvature = np.abs(ahead - behind) / np.maximum(span, 1e-3)
+    return np.minimum(max_speed, np.sqrt(max_lat / np.maximum(curvature, 1e-6)))
+
+
+def _live_lanes(successors: list[list[int]], n_lanes: int) -> np.ndarray:
+    """Lanes from which a vehicle can drive forever (dead ends pruned repeatedly)."""
+    live = np.ones(n_lanes, dtype=bool)
+    changed = True
+    while changed:
+        changed = False
+        for lane in range(n_lanes):
+            if live[lane] and not any(live[b] for b in successors[lane]):
+                live[lane] = False
+                changed = True
+    return live
+
+
+def _paths_conflict(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two centre lines come close anywhere except along a common first stretch (a diverge)."""
+    dist = np.linalg.norm(a[:, None, :] - b[None, :, :], axis=-1)
+    close_a = dist.min(axis=1) < CONFLICT_CLEARANCE_M
+    close_b = dist.min(axis=0) < CONFLICT_CLEARANCE_M
+    if np.linalg.norm(a[0] - b[0]) < SHARED_START_M:
+        close_a = close_a[np.argmin(close_a) :] if not close_a.all() else close_a[:0]
+        close_b = close_b[np.argmin(close_b) :] if not close_b.all() else close_b[:0]
+    return bool(close_a.any() or close_b.any())
+
+
+class DrivableMask:
+    """Raster of where a vehicle centre is on the road: within half a lane width + margin of a centre line.
+
+    Built once from the resampled lanes (a nearest-centre-point query per cell), so the per-step
+    off-road test is one array look-up.
+    """
+
+    def __init__(self, graph, table: LaneTable, margin_m: float, cell_m: float = 0.5) -> None:
+        from scipy.spatial import cKDTree
+
+        half_width = np.concatenate(
+            [
+                0.5
+                * np.interp(
+                    np.minimum(np.arange(table.last_segment[lane] + 2) * SPACING_M, table.length[lane]),
+                    graph.point_s[graph.lane_start[lane] : graph.lane_start[lane + 1]],
+                    graph.point_width[graph.lane_start[lane] : graph.lane_start[lane + 1]],
+                )
+                for lane in range(table.n_lanes)
+            ]
+        )
+        reach = float(half_width.max()) + margin_m
+        self.cell_m = cell_m
+        self.origin = table.xy.min(axis=0) - reach - cell_m
+        size = np.ceil((table.xy.max(axis=0) + reach + cell_m - self.origin) / cell_m).astype(np.int64)
+        gx, gy = np.meshgrid(np.arange(size[0]), np.arange(size[1]), indexing="ij")
+        centres = self.origin + (np.stack([gx.ravel(), gy.ravel()], axis=1) + 0.5) * cell_m
+        dist, idx = cKDTree(table.xy).query(centres, distance_upper_bound=reach + cell_m)
+        found = np.isfinite(dist)
+        on_road = np.zeros(len(centres), dtype=bool)
+        on_road[found] = dist[found] <= half_width[idx[found]] + margin_m
+        self.mask = on_road.reshape(size[0], size[1])
+
+    def on_road(self, x: float, y: float) -> bool:
+        """Whether the point (x, y) is within the drivable area (outside the raster is off-road)."""
+        i = int((x - self.origin[0]) // self.cell_m)
+        j = int((y - self.origin[1]) // self.cell_m)
+        return 0 <= i < self.mask.shape[0] and 0 <= j < self.mask.shape[1] and bool(self.mask[i, j])
+
+
+class ConnectorIndex:
+    """Which junction connector lanes a point stands on (the ego's, so traffic yields to it)."""
+
+    def __init__(self, graph, table: LaneTable, radius_m: float = 2.0) -> None:
+        self.radius_m = radius_m
+        connectors = np.flatnonzero(table.is_connector)
+        junctions = np.unique(table.junction[connectors])
+        self.boxes = np.zeros((len(junctions), 4))
+        self.points: list[np.ndarray] = []
+        self.lanes: list[np.ndarray] = []
+        for k, junction in enumerate(junctions):
+            lanes = connectors[table.junction[connectors] == junction]
+            xy = np.concatenate([table.lane_xy(int(lane)) for lane in lanes])
+            owner = np.concatenate([np.full(len(table.lane_xy(int(lane))), lane) for lane in lanes])
+            self.boxes[k] = [*(xy.min(axis=0) - radius_m), *(xy.max(axis=0) + radius_m)]
+            self.points.append(xy)
+            self.lanes.append(owner)
+
+    def lanes_at(self, x: float, y: float) -> np.ndarray:
+        """Connector lanes whose centre line passes within radius_m of (x, y)."""
+        inside = np.flatnonzero(
+            (self.boxes[:, 0] <= x)
+            & (x <= self.boxes[:, 2])
+            & (self.boxes[:, 1] <= y)
+            & (y <= self.boxes[:, 3])
+        )
+        if inside.size == 0:
+            return np.empty(0, dtype=np.int64)
+        found = []
+        for k in inside:
+            d2 = (self.points[k][:, 0] - x) ** 2 + (self.points[k][:, 1] - y) ** 2
+            found.append(self.lanes[k][d2 < self.radius_m**2])
+        return np.unique(np.concatenate(found))

@@ -1,0 +1,293 @@
+"""The World protocol (what DrivingEnv drives) and SimWorld, the embedded vectorised simulator.
+
+SimWorld steps at 1/15 s: the ego follows a kinematic bicycle under (steer, throttle, brake); background
+vehicles follow lanes with IDM and junction reservations (vlmrl.sim.traffic); every vehicle pair is
+tested for oriented-box overlap each step. Frame = CARLA's (x east, y south, yaw from +x toward +y).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Protocol
+
+import numpy as np
+
+from vlmrl.envs.state import CollisionKind
+from vlmrl.sim.dynamics import EgoParams, EgoState, step_bicycle
+from vlmrl.sim.idm import IdmParams
+from vlmrl.sim.lanes import ConnectorIndex, DrivableMask, LaneTable
+from vlmrl.sim.traffic import Obstacle, Traffic, TrafficParams
+
+DT = 1.0 / 15.0
+EGO_ID = 0
+SIGNAL_GREEN = 2  # carla.TrafficLightState.Green; lights are not simulated, so every light is green
+CLEAR_RADIUS_M = 10.0  # background vehicles this close to a (re)spawned ego are moved elsewhere
+
+
+@dataclass
+class VehicleControl:
+    """A control like carla.VehicleControl: steer in [-1, 1], throttle and brake in [0, 1]."""
+
+    steer: float = 0.0
+    throttle: float = 0.0
+    brake: float = 0.0
+
+
+@dataclass
+class CollisionEvent:
+    """One contact of the ego on this step."""
+
+    actor_id: int  # the ego's (EGO_ID) or a vehicle's id
+    other_id: int  # partner vehicle id, -1 for static / off-road
+    other_kind: int  # CollisionKind
+    speed_kmh: float  # the actor's speed at impact
+
+
+@dataclass
+class WorldSnapshot:
+    """Everything the env needs after one step (arrays are copies the caller may keep)."""
+
+    time_s: float
+    frame: int
+    ego_xy: np.ndarray  # (2,) box centre
+    ego_yaw_rad: float
+    ego_speed_ms: float
+    ego_velocity: np.ndarray  # (2,)
+    ego_control: VehicleControl  # applied (smoothed) control
+    ego_extent: np.ndarray  # (2,) half length, half width
+    actor_ids: np.ndarray  # (A,) background vehicles present now
+    actor_xy: np.ndarray  # (A,2)
+    actor_yaw_rad: np.ndarray  # (A,)
+    actor_speed_ms: np.ndarray  # (A,)
+    actor_extent: np.ndarray  # (A,2)
+    collisions: list[CollisionEvent]
+    off_road: bool
+    signals: np.ndarray  # (S,) int traffic-light states (carla.TrafficLightState codes)
+    has_ego: bool = True  # False until spawn_ego (benchmarks run traffic only)
+    ego_id: int = EGO_ID
+
+
+class World(Protocol):
+    """What DrivingEnv needs from a world: the embedded simulator or a CARLA server adapter."""
+
+    graph: object
+    dt: float
+
+    def reset(self, seed: int | None) -> None: ...
+
+    def spawn_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot: ...
+
+    def set_traffic(self, n_vehicles: int) -> None: ...
+
+    def step(self, control: VehicleControl | None) -> WorldSnapshot: ...
+
+    def close(self) -> None: ...
+
+
+@dataclass
+class _Stats:
+    background_collisions: int = 0
+    max_stopped_s: float = 0.0
+    steps: int = 0
+    respawns: int = 0
+    stuck_removals: int = 0
+    deadlocks_resolved: int = 0
+    ego_collisions: int = 0
+
+
+class SimWorld:
+    """The embedded simulator on a LaneGraph. Background traffic is set with set_traffic(n).
+
+    reset(seed) re-seeds and respawns the current number of background vehicles; set_traffic(n) replaces
+    them by n new ones. Controls outside their ranges are clipped; a NaN control raises ValueError.
+    """
+
+    def __init__(
+        self,
+        graph,
+        *,
+        seed: int | None = 0,
+        steer_smoothing: float = 0.75,
+        off_road_margin_m: float = 1.0,
+        ego_params: EgoParams | None = None,
+        traffic_params: TrafficParams | None = None,
+        idm_params: IdmParams | None = None,
+    ) -> None:
+        if not 0.0 <= steer_smoothing < 1.0:
+            raise ValueError(f"steer_smoothing must be in [0, 1), got {steer_smoothing}")
+        self.graph = graph
+        self.dt = DT
+        self.steer_smoothing = steer_smoothing
+        self.ego_params = ego_params or EgoParams()
+        self.table = LaneTable(graph)
+        self.drivable = DrivableMask(graph, self.table, off_road_margin_m)
+        self.connectors = ConnectorIndex(graph, self.table)
+        self.traffic = Traffic(
+            self.table,
+            graph.spawn_lane,
+            graph.spawn_s,
+            traffic_params or TrafficParams(),
+            idm_params or IdmParams(),
+        )
+        self.ego_extent = np.array([self.ego_params.half_length_m, self.ego_params.half_width_m])
+        self.signal_states = np.full(len(graph.signals), SIGNAL_GREEN, dtype=np.int64)
+        self.n_vehicles = 0
+        self.reset(seed)
+
+    # ------------------------------------------------------------------------------------- protocol
+
+    def reset(self, seed: int | None) -> None:
+        """Re-seed, remove the ego, respawn the background vehicles and zero the clock and stats."""
+        self.rng = np.random.default_rng(seed)
+        self.time_s = 0.0
+        self.frame = 0
+        self.ego: EgoState | None = None
+        self.applied = VehicleControl()
+        self._stats = _Stats()
+        self.traffic.populate(self.n_vehicles, self.rng, None)
+
+    def spawn_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot:
+        """Place (or teleport) the ego at rest with its box centre at (x, y); nearby traffic is moved away."""
+        yaw = math.radians(yaw_deg)
+        offset = self.ego_params.centre_offset_m
+        self.ego = EgoState(x - offset * math.cos(yaw), y - offset * math.sin(yaw), yaw, 0.0)
+        self.applied = VehicleControl()
+        centre = np.array([x, y], dtype=np.float64)
+        self.traffic.clear_around(centre, CLEAR_RADIUS_M, self.rng)
+        return self._snapshot([], self._ego_off_road())
+
+    def set_traffic(self, n_vehicles: int) -> None:
+        """Replace the background traffic by n_vehicles new vehicles (0 empty, 20 regular, 40 dense)."""
+        if n_vehicles < 0:
+            raise ValueError(f"n_vehicles must be >= 0, got {n_vehicles}")
+        self.n_vehicles = int(n_vehicles)
+        ego_xy = None if self.ego is None else self._ego_centre()
+        self.traffic.populate(self.n_vehicles, self.rng, ego_xy)
+
+    def step(self, control: VehicleControl | None) -> WorldSnapshot:
+        """Advance one dt. `None` applies no control (traffic only when no ego has been spawned)."""
+        obstacle = None
+        if self.ego is not None:
+            self._apply_control(control or VehicleControl())
+            step_bicycle(
+                self.ego,
+                self.applied.steer,
+                self.applied.throttle,
+                self.applied.brake,
+                self.ego_params,
+                self.dt,
+            )
+            centre = self._ego_centre()
+            lanes = self.connectors.lanes_at(float(centre[0]), float(centre[1]))
+            obstacle = Obstacle(centre, self.ego.yaw_rad, self.ego_extent, self.ego.speed_ms, lanes)
+        self.time_s += self.dt
+        self.frame += 1
+        events = self.traffic.step(self.dt, self.time_s, self.rng, obstacle)
+        stats = self._stats
+        stats.steps += 1
+        stats.background_collisions += len(events["crashes"])
+        stats.respawns += events["respawned"]
+        stats.stuck_removals += events["stuck"]
+        stats.deadlocks_resolved += events["deadlocks"]
+        stats.max_stopped_s = max(stats.max_stopped_s, self.traffic.max_stopped_s)
+        collisions = []
+        if self.ego is not None:
+            speed_kmh = self.ego.speed_ms * 3.6
+            for slot in events["ego_contacts"]:
+                other = int(self.traffic.ids[slot])
+                collisions.append(CollisionEvent(EGO_ID, other, int(CollisionKind.VEHICLE), speed_kmh))
+            stats.ego_collisions += len(collisions)
+        return self._snapshot(collisions, self._ego_off_road())
+
+    def close(self) -> None:
+        """Nothing to release: the world lives in this process."""
+
+    # ------------------------------------------------------------------------------------ extras
+
+    @property
+    def stats(self) -> dict:
+        """Background-traffic counters since reset (for benchmarks and sanity checks)."""
+        s = self._stats
+        return {
+            "background_collisions": s.background_collisions,
+            "max_stopped_s": s.max_stopped_s,
+            "steps": s.steps,
+            "respawns": s.respawns,
+            "stuck_removals": s.stuck_removals,
+            "deadlocks_resolved": s.deadlocks_resolved,
+            "ego_collisions": s.ego_collisions,
+        }
+
+    def add_vehicle(
+        self,
+        route: list[int],
+        s: float = 0.0,
+        *,
+        speed_ms: float = 0.0,
+        desired_speed_ms: float | None = None,
+    ) -> int:
+        """Place one more background vehicle on a lane route (lane indices, each a successor of the last)
+        at s metres along its first lane; returns its id. For scenarios and tests."""
+        slot = self.traffic.add_slots(1)
+        desired = self.traffic.params.speed_limit_ms if desired_speed_ms is None else desired_speed_ms
+        return self.traffic.place(slot, list(route), s, speed_ms, desired, self.rng)
+
+    def set_desired_speed(self, vehicle_id: int, speed_ms: float) -> None:
+        """Change a background vehicle's desired speed (0 makes it brake to a stop)."""
+        slot = np.flatnonzero(self.traffic.ids == vehicle_id)
+        if slot.size == 0:
+            raise KeyError(f"no background vehicle with id {vehicle_id}")
+        self.traffic.desired[slot[0]] = speed_ms
+
+    # ----------------------------------------------------------------------------------- internals
+
+    def _apply_control(self, control: VehicleControl) -> None:
+        values = (control.steer, control.throttle, control.brake)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"control must be finite, got {control}")
+        steer = min(1.0, max(-1.0, float(control.steer)))
+        smoothed = self.steer_smoothing * self.applied.steer + (1.0 - self.steer_smoothing) * steer
+        self.applied = VehicleControl(
+            smoothed, min(1.0, max(0.0, float(control.throttle))), min(1.0, max(0.0, float(control.brake)))
+        )
+
+    def _ego_centre(self) -> np.ndarray:
+        ego, offset = self.ego, self.ego_params.centre_offset_m
+        return np.array(
+            [ego.rear_x + offset * math.cos(ego.yaw_rad), ego.rear_y + offset * math.sin(ego.yaw_rad)]
+        )
+
+    def _ego_off_road(self) -> bool:
+        if self.ego is None:
+            return False
+        centre = self._ego_centre()
+        return not self.drivable.on_road(float(centre[0]), float(centre[1]))
+
+    def _snapshot(self, collisions: list[CollisionEvent], off_road: bool) -> WorldSnapshot:
+        t = self.traffic
+        act = t.active
+        if self.ego is not None:
+            ego_xy = self._ego_centre()
+            yaw, speed = self.ego.yaw_rad, self.ego.speed_ms
+        else:
+            ego_xy, yaw, speed = np.zeros(2), 0.0, 0.0
+        return WorldSnapshot(
+            time_s=self.time_s,
+            frame=self.frame,
+            ego_xy=ego_xy,
+            ego_yaw_rad=yaw,
+            ego_speed_ms=speed,
+            ego_velocity=np.array([speed * math.cos(yaw), speed * math.sin(yaw)]),
+            ego_control=VehicleControl(self.applied.steer, self.applied.throttle, self.applied.brake),
+            ego_extent=self.ego_extent.copy(),
+            actor_ids=t.ids[act],
+            actor_xy=t.xy[act],
+            actor_yaw_rad=np.arctan2(np.sin(t.yaw[act]), np.cos(t.yaw[act])),
+            actor_speed_ms=t.speed[act],
+            actor_extent=t.extent[act],
+            collisions=collisions,
+            off_road=off_road,
+            signals=self.signal_states.copy(),
+            has_ego=self.ego is not None,
+        )

@@ -15,6 +15,12 @@ from vlmrl.maps import LaneGraph, MarkingType, load_map
 from vlmrl.maps import cache as map_cache
 from vlmrl.maps.spawn import JUNCTION_MARGIN_M
 
+# Well-formed XML that CARLA's parser rejects (a lane section beyond the road's length).
+BROKEN_ROAD_XODR = (
+    '<OpenDRIVE><road id="1" length="abc"><lanes><laneSection s="0"><right><lane id="-1" type="driving"/>'
+    "</right></laneSection></lanes></road></OpenDRIVE>"
+)
+
 
 def lane_ends(graph: LaneGraph) -> tuple[np.ndarray, np.ndarray]:
     return graph.points[graph.lane_start[:-1]], graph.points[graph.lane_start[1:] - 1]
@@ -246,6 +252,7 @@ def test_cli_render_writes_png(tmp_path: Path, capsys: pytest.CaptureFixture) ->
         ("<osm><road/></osm>", ["info", "{file}"], "root element is <osm>"),
         ("<OpenDRIVE><header/></OpenDRIVE>", ["info", "{file}"], "has no <road> elements"),
         (straight_road_xodr("sidewalk"), ["info", "{file}"], "has no driving lanes"),
+        (BROKEN_ROAD_XODR, ["info", "{file}"], "not valid OpenDRIVE"),
         (
             straight_road_xodr(),
             ["route", "{file}", "--from", "0", "--to", "99"],

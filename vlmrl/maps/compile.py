@@ -29,10 +29,14 @@ def compile_lane_graph(source: MapSource) -> LaneGraph:
     import carla
 
     sections = _section_bounds(source.opendrive_root())
-    cmap = carla.Map(source.name, source.text())
-    topology = cmap.get_topology()
-    # The topology misses dead-end lanes CARLA cannot place an end waypoint on; the waypoint scan finds them.
-    candidates = {_key(w) for w in cmap.generate_waypoints(LANE_SCAN_STEP_M)} | {_key(a) for a, _ in topology}
+    try:
+        cmap = carla.Map(source.name, source.text())
+        topology = cmap.get_topology()
+        # The topology misses dead-end lanes CARLA cannot place an end waypoint on; the waypoint scan finds them.
+        scanned = cmap.generate_waypoints(LANE_SCAN_STEP_M)
+    except RuntimeError as exc:
+        raise UserError(f"{source.path} is not valid OpenDRIVE: CARLA's parser says {exc!s}") from None
+    candidates = {_key(w) for w in scanned} | {_key(a) for a, _ in topology}
     sampled = {
         key: lane for key in sorted(candidates) if (lane := _sample_lane(cmap, key, sections)) is not None
     }

@@ -125,30 +125,28 @@ class LaneGraph:
         """Project each position onto the closer of the two polyline segments around its nearest point."""
         lane = self.point_lane[point]
         first, last = self.lane_start[lane], self.lane_start[lane + 1] - 1
-        seg_a = np.stack([np.maximum(point - 1, first), point])  # (2, N): segment before, segment after
+        # Row 0: the segment ending at the point; row 1: the segment starting there (degenerate at lane ends).
+        seg_a = np.stack([np.maximum(point - 1, first), point])
         seg_b = np.stack([point, np.minimum(point + 1, last)])
-        pa, pb = self.points[seg_a], self.points[seg_b]
-        seg = pb - pa
-        t = np.einsum("knd,knd->kn", query[None] - pa, seg) / np.maximum(
-            np.einsum("knd,knd->kn", seg, seg), 1e-12
-        )
-        t = np.clip(t, 0.0, 1.0)
-        foot = pa + t[..., None] * seg
-        dist = np.linalg.norm(query[None] - foot, axis=-1)
-        pick, cols = np.argmin(dist, axis=0), np.arange(len(query))
-        a, b, t, foot, dist = (
-            seg_a[pick, cols],
-            seg_b[pick, cols],
-            t[pick, cols],
-            foot[pick, cols],
-            dist[pick, cols],
-        )
-        s = self.point_s[a] + t * (self.point_s[b] - self.point_s[a])
+        ax, ay = self.points[seg_a, 0], self.points[seg_a, 1]
+        dx, dy = self.points[seg_b, 0] - ax, self.points[seg_b, 1] - ay
+        rx, ry = query[:, 0] - ax, query[:, 1] - ay
+        t = np.clip((rx * dx + ry * dy) / np.maximum(dx * dx + dy * dy, 1e-12), 0.0, 1.0)
+        ex, ey = rx - t * dx, ry - t * dy  # from the foot of the perpendicular to the query
+        dist2 = ex * ex + ey * ey
+        pick = (dist2[1] < dist2[0]).astype(np.intp)
+        cols = np.arange(len(query))
+        a, b, t = seg_a[pick, cols], seg_b[pick, cols], t[pick, cols]
+        ex, ey = ex[pick, cols], ey[pick, cols]
         nearest_point = np.where(t < 0.5, a, b)
         yaw = self.point_yaw[nearest_point]
-        right = np.stack([-np.sin(yaw), np.cos(yaw)], axis=1)
-        lateral = np.einsum("ij,ij->i", query - foot, right)
-        return Nearest(lane=lane, point=nearest_point, s=s, lateral_offset_m=lateral, distance_m=dist)
+        return Nearest(
+            lane=lane,
+            point=nearest_point,
+            s=self.point_s[a] + t * (self.point_s[b] - self.point_s[a]),
+            lateral_offset_m=ey * np.cos(yaw) - ex * np.sin(yaw),  # component along the right normal
+            distance_m=np.sqrt(ex * ex + ey * ey),
+        )
 
     def lane_point(self, lane: int, s: float) -> tuple[np.ndarray, float]:
         """Interpolated position (2,) and heading (radians) at distance s along a lane (clamped to it)."""

@@ -244,6 +244,13 @@ def test_cli_render_writes_png(tmp_path: Path, capsys: pytest.CaptureFixture) ->
     assert code == 0 and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_cli_generate_writes_a_loadable_town(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    code, out, _ = run_cli(capsys, "generate", "--out", str(tmp_path), "--names", "grid_small")
+    assert code == 0 and (tmp_path / "grid_small.xodr").is_file() and "grid_small.xodr" in out
+    code, out, _ = run_cli(capsys, "info", str(tmp_path / "grid_small.xodr"), "--json")
+    assert code == 0 and json.loads(out)["spawn_points"] > 0
+
+
 @pytest.mark.parametrize(
     ("content", "argv", "message"),
     [
@@ -270,6 +277,7 @@ def test_cli_render_writes_png(tmp_path: Path, capsys: pytest.CaptureFixture) ->
         ),
         (straight_road_xodr(), ["route", "{file}", "--from", "0", "--to", "north"], "neither a spawn index"),
         (None, ["info", "no_such_town"], "unknown map 'no_such_town'"),
+        (None, ["generate", "--out", "{dir}", "--names", "nowhere"], "unknown town 'nowhere'"),
     ],
 )
 def test_cli_bad_input_is_one_line_exit_2(

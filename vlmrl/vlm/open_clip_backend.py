@@ -144,16 +144,12 @@ def _quiet_random_init_warning() -> Iterator[None]:
 
 
 def _load_weights(model: torch.nn.Module, source: ModelSource) -> None:
-    """Load a checkpoint strictly; a mismatch is the user's file not fitting the named architecture."""
+    """Load a checkpoint strictly; any failure is the user's file not fitting the model or being damaged."""
     try:
         open_clip.load_checkpoint(model, str(source.checkpoint), strict=True)
-    except RuntimeError as exc:
-        first = str(exc).strip().splitlines()[0][:200]
+    except Exception as exc:  # torch, safetensors and open_clip's resizing raise assorted types
+        first = " ".join(str(exc).split())[:200]
         raise UserError(
-            f"checkpoint {source.checkpoint} does not fit model {source.name} ({first}): "
-            "name the architecture it was trained with (ARCH@FILE) or fix its open_clip_config.json"
-        ) from None
-    except (OSError, ValueError) as exc:
-        raise UserError(
-            f"checkpoint {source.checkpoint} unreadable ({exc}): re-download or re-save it"
+            f"checkpoint {source.checkpoint} cannot be loaded as {source.name} ({type(exc).__name__}: {first}): "
+            "name the architecture it was trained with (ARCH@FILE), fix its open_clip_config.json, or re-download it"
         ) from None

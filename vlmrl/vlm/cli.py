@@ -1,0 +1,97 @@
+"""`vlmrl vlm <command>`: vision-language model tools; one `add_*_command` per sub-command.
+
+Heavy imports (torch, open_clip) happen inside the command functions so `vlmrl --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser("vlm", help="vision-language models: score prompts on images")
+    vlm_sub = parser.add_subparsers(dest="vlm_command", metavar="COMMAND", required=True)
+    add_score_command(vlm_sub)
+
+
+def add_score_command(subparsers: argparse._SubParsersAction) -> None:
+    from vlmrl.config import VlmConfig
+    from vlmrl.rewards.vlm_methods import ClgParams
+
+    vlm_defaults, clg = VlmConfig(), ClgParams()
+    parser = subparsers.add_parser(
+        "score",
+        help="score images against a contrasting goal pair (sim_pos, sim_neg, CLG, normalised)",
+        description="Prompt workbench: per image, the similarity to the positive and the negative goal, "
+        "the CLG score alpha*sim_pos - (1-alpha)*sim_neg and its normalised value (paper Eq. 7 and 10).",
+    )
+    parser.add_argument(
+        "images", nargs="+", metavar="IMAGE", help="image files or folders of images, in order"
+    )
+    parser.add_argument("--model", default=vlm_defaults.model, help="model name, folder or checkpoint")
+    parser.add_argument("--pos", default=vlm_defaults.positive_goal, help="positive language goal")
+    parser.add_argument("--neg", default=vlm_defaults.negative_goal, help="negative language goal")
+    parser.add_argument(
+        "--alpha", type=float, default=clg.alpha, help="weight of the positive goal (beta = 1-alpha)"
+    )
+    parser.add_argument(
+        "--theta-min", type=float, default=clg.theta_min, help="normalisation lower threshold"
+    )
+    parser.add_argument(
+        "--theta-max", type=float, default=clg.theta_max, help="normalisation upper threshold"
+    )
+    parser.add_argument("--device", default=vlm_defaults.device, help="auto, cpu, cuda or cuda:N")
+    parser.add_argument("--batch", type=int, default=vlm_defaults.batch_size, help="images per encoder batch")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--plot", type=Path, metavar="OUT.png", help="draw the scores over the sequence")
+    parser.set_defaults(func=run_score)
+
+
+def run_score(args: argparse.Namespace) -> int:
+    from vlmrl.errors import UserError
+    from vlmrl.vlm import load_encoder
+    from vlmrl.vlm.workbench import encode_frames, image_paths, plot_scores, read_rgb, score_goals
+
+    if not 0.0 <= args.alpha <= 1.0:
+        raise UserError(f"--alpha {args.alpha}: must lie in [0, 1]")
+    if not args.theta_min < args.theta_max:
+        raise UserError(f"--theta-min {args.theta_min} must be below --theta-max {args.theta_max}")
+    paths = image_paths(args.images)
+    frames = [read_rgb(p) for p in paths]
+    encoder = load_encoder(args.model, device=args.device, batch_size=args.batch)
+    scores = score_goals(
+        encode_frames(encoder, frames),
+        encoder.encode_text([args.pos, args.neg]),
+        args.alpha,
+        args.theta_min,
+        args.theta_max,
+    )
+    rows = [
+        {
+            "image": str(path),
+            "sim_pos": float(scores.sim_pos[i]),
+            "sim_neg": float(scores.sim_neg[i]),
+            "clg": float(scores.clg[i]),
+            "normalised": float(scores.normalised[i]),
+        }
+        for i, path in enumerate(paths)
+    ]
+    if args.plot:
+        title = f"{encoder.name}: + {args.pos!r} / - {args.neg!r}"
+        plot_scores(frames, scores, args.plot, (args.theta_min, args.theta_max), title)
+    if args.json:
+        header = {"model": encoder.name, "positive": args.pos, "negative": args.neg, "alpha": args.alpha}
+        thresholds = {"theta_min": args.theta_min, "theta_max": args.theta_max}
+        print(json.dumps({**header, **thresholds, "images": rows}, indent=2))
+        return 0
+    width = max(len(r["image"]) for r in rows)
+    print(f"{'image':<{width}}  {'sim_pos':>8}  {'sim_neg':>8}  {'clg':>8}  {'norm':>6}")
+    for r in rows:
+        print(
+            f"{r['image']:<{width}}  {r['sim_pos']:8.4f}  {r['sim_neg']:8.4f}  {r['clg']:8.4f}  {r['normalised']:6.3f}"
+        )
+    if args.plot:
+        print(f"plot written to {args.plot}")
+    return 0

@@ -41,6 +41,30 @@ LOOKAHEAD_M = SAMPLE_STEP_M * (N_SAMPLES - 1)
 HEAD_DISTANCE_M = 6.0  # a queue head this close to its junction claims its turn
 ROW_SPAN_M = 1e7  # per-row offset that makes one searchsorted serve all paths
 STOPPED_MS = 0.1
+# Per-vehicle state arrays (first axis = slot), kept when slots are added.
+SLOT_ARRAYS = (
+    "active",
+    "ids",
+    "path",
+    "path_end",
+    "path_count",
+    "s",
+    "speed",
+    "desired",
+    "extent",
+    "xy",
+    "yaw",
+    "stopped_s",
+    "crashed_until",
+    "arrival",
+    "next_group",
+    "next_start",
+    "next_end",
+    "held",
+    "held_start",
+    "held_end",
+    "granted_at",
+)
 PARKED_XY = 1e7  # where empty slots sit, far from everything
 
 
@@ -93,7 +117,6 @@ class Traffic:
         self.spawn_s = np.asarray(spawn_s, dtype=np.float64)[usable]
         self.spawn_xy, _ = table.pose(self.spawn_lane, self.spawn_s)
         self.sample_d = np.arange(N_SAMPLES) * SAMPLE_STEP_M
-        self.map_arrays = {"spawn_lane", "spawn_s", "spawn_xy", "sample_d"}
         self.next_id = 1
         self.allocate(0)
 
@@ -124,11 +147,6 @@ class Traffic:
         self.leader = np.full(n, -1, dtype=np.int64)
         self.gap = np.full(n, np.inf)
         self.lead_speed = np.zeros(n)
-        self.slot_arrays = [
-            name
-            for name, value in vars(self).items()
-            if isinstance(value, np.ndarray) and name not in self.map_arrays
-        ]
         self.max_stopped_s = 0.0
         self._tick = 0
         self._upper = np.triu(np.ones((n, n + 1), dtype=bool), k=1)  # pairs (i, j > i), column n = the ego
@@ -137,7 +155,7 @@ class Traffic:
     def add_slots(self, k: int) -> int:
         """Append k empty slots (keeping every vehicle); returns the first new slot."""
         first = self.n
-        old = {name: getattr(self, name) for name in self.slot_arrays}
+        old = {name: getattr(self, name) for name in SLOT_ARRAYS}
         self.allocate(first + k)
         for name, value in old.items():
             getattr(self, name)[:first] = value

@@ -139,13 +139,16 @@ class SimWorld:
 
     def reset(self, seed: int | None) -> None:
         """Re-seed, remove the ego, respawn the background vehicles and zero the clock and stats."""
-        self.rng = np.random.default_rng(seed)
+        # Two streams: the vehicles reset() respawns draw from their own, so what follows (set_traffic,
+        # steps) depends only on the seed, not on how many vehicles the previous episode had.
+        main, respawn = np.random.SeedSequence(seed).spawn(2)
+        self.rng = np.random.default_rng(main)
         self.time_s = 0.0
         self.frame = 0
         self.ego: EgoState | None = None
         self.applied = VehicleControl()
         self._stats = _Stats()
-        self.traffic.populate(self.n_vehicles, self.rng, None)
+        self.traffic.populate(self.n_vehicles, np.random.default_rng(respawn), None)
 
     def spawn_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot:
         """Place (or teleport) the ego at rest with its box centre at (x, y); nearby traffic is moved away."""

@@ -14,9 +14,20 @@ SAFE_DRIVING_TARGET = "A car is driving safely"
 CAR_BASELINE = "A car"
 
 
+def similarities(image_embeddings: np.ndarray, goal_embeddings: np.ndarray) -> np.ndarray:
+    """Cosine similarities (Eq. 5) of unit image rows with unit goal rows: (N, D), (K, D) -> (N, K) float64.
+
+    The product runs in the embeddings' own float dtype (no (N, D) float64 copy), the result is float64.
+    """
+    x = np.asarray(image_embeddings)
+    dtype = x.dtype if x.dtype in (np.float32, np.float64) else np.float64
+    goals = np.asarray(goal_embeddings, dtype=dtype).reshape(-1, x.shape[-1])
+    return (x.astype(dtype, copy=False) @ goals.T).astype(np.float64)
+
+
 def similarity(image_embeddings: np.ndarray, goal_embedding: np.ndarray) -> np.ndarray:
-    """Cosine similarity (Eq. 5) of each unit image row with one unit goal: (N, D), (D,) -> (N,)."""
-    return np.asarray(image_embeddings, dtype=np.float64) @ np.asarray(goal_embedding, dtype=np.float64)
+    """Cosine similarity of each unit image row with one unit goal: (N, D), (D,) -> (N,)."""
+    return similarities(image_embeddings, goal_embedding)[:, 0]
 
 
 def clg_score(sim_pos: np.ndarray, sim_neg: np.ndarray, alpha: float = 0.5) -> np.ndarray:
@@ -44,12 +55,15 @@ def vlm_rm_score(
     Equal to 1 - 0.5*||alpha*proj_L(x) + (1-alpha)*x - t||^2 with L the line through b and t: alpha = 1
     keeps only the component along the baseline->target direction, alpha = 0 is the plain distance to t.
     """
-    x = np.asarray(image_embeddings, dtype=np.float64)
     t = np.asarray(target, dtype=np.float64)
     d = t - np.asarray(baseline, dtype=np.float64)
-    diff = x - t
+    x = np.asarray(image_embeddings)
+    # With diff = x - t: diff.d = x.d - t.d, |diff|^2 = |x|^2 - 2 x.t + |t|^2; x.t and x.d in one (N, 2) product.
+    x_t, x_d = similarities(x, np.stack([t, d])).T
+    x_sq = np.einsum("nd,nd->n", x, x).astype(np.float64)
+    diff_d, diff_sq = x_d - t @ d, x_sq - 2.0 * x_t + t @ t
     d_sq = float(d @ d)
-    along_sq = (diff @ d) ** 2 / d_sq if d_sq > 0 else np.zeros(len(x))  # |component of diff along d|^2
+    along_sq = diff_d**2 / d_sq if d_sq > 0 else np.zeros(len(x))  # |component of diff along d|^2
     # ||alpha*p + (1-alpha)*diff||^2 with p that component: p.diff = |p|^2 gives alpha*(2-alpha)*|p|^2 + ...
-    sq = alpha * (2.0 - alpha) * along_sq + (1.0 - alpha) ** 2 * np.einsum("nd,nd->n", diff, diff)
+    sq = alpha * (2.0 - alpha) * along_sq + (1.0 - alpha) ** 2 * diff_sq
     return 1.0 - 0.5 * sq

@@ -85,9 +85,11 @@ class VlmRl(RewardMethod):
         return roles
 
     def score(self, image_embeddings: np.ndarray, text_embeddings: Mapping[str, np.ndarray]) -> np.ndarray:
-        alpha, unused = self.params.alpha, np.zeros(len(image_embeddings))
-        pos = semantic.similarity(image_embeddings, text_embeddings["positive"]) if alpha > 0 else unused
-        neg = semantic.similarity(image_embeddings, text_embeddings["negative"]) if alpha < 1 else unused
+        roles = list(self.prompts())
+        rows = semantic.similarities(image_embeddings, [text_embeddings[r] for r in roles]).T
+        sims = dict(zip(roles, rows, strict=True))
+        unused = np.zeros(len(image_embeddings))
+        pos, neg, alpha = sims.get("positive", unused), sims.get("negative", unused), self.params.alpha
         return semantic.clg_score(pos, neg, alpha)
 
     def normalised(self, score: np.ndarray) -> np.ndarray:

@@ -1,0 +1,31 @@
+"""The offline sandbox VLM: frozen pretrained MiniLM text tower + small ViT trained on this simulator's frames.
+
+`vlmrl-sandbox` names the shipped weights (vlmrl/vlm/weights/sandbox); a folder written by
+`vlmrl vlm train-sandbox` works as a model name too. Importing this package stays light (no torch).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+SANDBOX_NAME = "vlmrl-sandbox"
+SANDBOX_KEY = "vlmrl_sandbox"  # the section of open_clip_config.json that marks a sandbox folder
+
+
+def accepts_sandbox(name: str) -> bool:
+    """True for `vlmrl-sandbox` and for model folders written by `train-sandbox`."""
+    if name == SANDBOX_NAME:
+        return True
+    config = Path(name).expanduser() / "open_clip_config.json"
+    try:
+        return config.is_file() and SANDBOX_KEY in json.loads(config.read_text())
+    except (OSError, ValueError):
+        return False
+
+
+def load_sandbox_encoder(name: str, device: str, batch_size: int, precision: str, resize_mode: str):
+    """The sandbox model as an `Encoder` (the `load_encoder` backend entry)."""
+    from vlmrl.vlm.sandbox.model import SandboxEncoder
+
+    return SandboxEncoder.load_sandbox(name, device, batch_size, precision, resize_mode)

@@ -1,0 +1,132 @@
+"""`vlmrl vlm train-sandbox` and `vlmrl vlm eval-sandbox`: reproduce and check the offline model.
+
+Only argparse at import time; torch, open_clip and the maps load inside the command functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from vlmrl.vlm.sandbox import SANDBOX_KEY, SANDBOX_NAME, accepts_sandbox
+
+DEFAULT_HELD_OUT = "grid_large"
+
+
+def add_train_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train-sandbox",
+        help="generate labelled frames and train the offline sandbox VLM (image tower against frozen MiniLM)",
+        description="Renders synthetic scenes (collisions, near misses, following, clear road, off-road, ...) "
+        "on the shipped towns except the held-out one, and trains the model's ViT and text projection "
+        "contrastively against the frozen all-MiniLM-L6-v2 caption embeddings. Writes a model folder "
+        "usable as --model / vlm.model.",
+    )
+    parser.add_argument("--out", required=True, metavar="DIR", help="model folder to write")
+    parser.add_argument("--seed", type=int, default=0, help="seed of scenes, captions and initial weights")
+    parser.add_argument("--minutes", type=float, default=40.0, help="training time budget (default 40)")
+    parser.add_argument(
+        "--steps", type=int, help="train exactly this many steps instead of filling --minutes (reproducible)"
+    )
+    parser.add_argument(
+        "--towns",
+        help="comma-separated training towns or .xodr paths (default: shipped towns but --held-out)",
+    )
+    parser.add_argument(
+        "--held-out", default=DEFAULT_HELD_OUT, help=f"town kept out of training (default {DEFAULT_HELD_OUT})"
+    )
+    parser.add_argument("--batch", type=int, default=128, help="frames per step (default 128)")
+    parser.add_argument(
+        "--threads", type=int, help="torch CPU threads (1 is fastest when other jobs share the cores)"
+    )
+    parser.set_defaults(func=run_train)
+
+
+def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "eval-sandbox",
+        help="ROC AUC of the CLG score per goal pair: collision + imminent-collision frames vs clear road",
+        description="Renders labelled frames on MAP (half clear road, half collisions and imminent "
+        "collisions), scores them with each {positive, negative} goal pair and prints ROC AUC per pair.",
+    )
+    parser.add_argument(
+        "--model", default=SANDBOX_NAME, help=f"model name or folder (default {SANDBOX_NAME})"
+    )
+    parser.add_argument(
+        "--map", help="shipped town or .xodr path (default: the model's held-out town, else grid_large)"
+    )
+    parser.add_argument("--goals", metavar="FILE.json", help="JSON list of {name, positive, negative}")
+    parser.add_argument("--frames", type=int, default=600, help="frames to render (default 600)")
+    parser.add_argument("--seed", type=int, default=1, help="seed of the evaluation scenes (default 1)")
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.set_defaults(func=run_eval)
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from vlmrl.errors import UserError
+    from vlmrl.maps import shipped_towns
+
+    if args.minutes <= 0 or (args.steps is not None and args.steps < 1) or args.batch < 2:
+        raise UserError("--minutes must be positive, --steps at least 1 and --batch at least 2")
+    towns = args.towns.split(",") if args.towns else [t for t in shipped_towns() if t != args.held_out]
+    if args.held_out in towns:
+        raise UserError(f"--held-out {args.held_out} is also a training town: leave it out of --towns")
+    if not towns:
+        raise UserError("no training towns: give --towns")
+    import torch
+
+    from vlmrl.maps import load_map
+    from vlmrl.vlm.sandbox.train import TrainSettings, train_sandbox
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    graphs = [load_map(town) for town in towns]
+    settings = TrainSettings(
+        towns=[g.name for g in graphs],
+        held_out=[args.held_out],
+        seed=args.seed,
+        minutes=args.minutes,
+        steps=args.steps,
+        batch_size=args.batch,
+    )
+    train_sandbox(settings, args.out, graphs=graphs)
+    return 0
+
+
+def run_eval(args: argparse.Namespace) -> int:
+    from vlmrl.maps import load_map
+    from vlmrl.vlm import load_encoder
+    from vlmrl.vlm.sandbox.evaluate import DEFAULT_GOALS, evaluate, load_goals
+
+    goals = load_goals(args.goals or DEFAULT_GOALS)
+    encoder = load_encoder(args.model, device=args.device)
+    graph = load_map(args.map or _held_out_town(args.model))
+    result = evaluate(encoder, graph, goals, n_frames=args.frames, seed=args.seed, progress=not args.json)
+    if args.json:
+        print(json.dumps(result))
+        return 0
+    counts = result["frames"]
+    print(
+        f"{result['model']} on {result['map']}: {counts['clear']} clear, {counts['collision']} collision, "
+        f"{counts['imminent']} imminent frames (seed {result['seed']})"
+    )
+    print(f"{'pair':<14} {'AUC':>6} {'coll.':>6} {'immin.':>6}  negative / positive goal")
+    for pair in result["pairs"]:
+        print(
+            f"{pair['name']:<14} {pair['auc']:6.3f} {pair['auc_collision']:6.3f} {pair['auc_imminent']:6.3f}  "
+            f"{pair['negative']!r} / {pair['positive']!r}"
+        )
+    return 0
+
+
+def _held_out_town(model: str) -> str:
+    """The first town a sandbox model folder was told to keep out of training, else the default."""
+    from vlmrl.vlm.sandbox.model import SHIPPED_FOLDER, read_config
+
+    if not accepts_sandbox(model):
+        return DEFAULT_HELD_OUT
+    folder = SHIPPED_FOLDER if model == SANDBOX_NAME else Path(model).expanduser()
+    held_out = read_config(folder)[SANDBOX_KEY].get("settings", {}).get("held_out") or [DEFAULT_HELD_OUT]
+    return held_out[0]

@@ -131,6 +131,9 @@ def test_chen_hand_values():
     fast = state(longitudinal_speed_ms=9.0)
     assert reward("chen", None, fast)[0] == pytest.approx(9 - 10 - 0.1)
     assert reward("chen", None, state(lateral_offset_m=-4.5))[0] == pytest.approx(-1 - 0.1)
+    # The env may end the episode off-route before 4 m (3 m by default): r_out still fires then.
+    off_route = state(lateral_offset_m=3.1, terminal=True, termination=Termination.OFF_ROUTE)
+    assert reward("chen", None, off_route)[0] == pytest.approx(-1 - 0.1)
 
 
 def test_chatscene_hand_values_include_the_constant_bonus():

@@ -11,7 +11,7 @@ import math
 import numpy as np
 from pydantic import Field
 
-from vlmrl.envs.state import DrivingState
+from vlmrl.envs.state import DrivingState, Termination
 from vlmrl.rewards import factors
 from vlmrl.rewards.base import RewardMethod, RewardParams, register
 
@@ -74,7 +74,9 @@ class WeightedSumParams(RewardParams):
 
     collision_weight: float
     max_speed_ms: float = Field(gt=0, description="r_fast = -1 above this longitudinal speed")
-    out_of_lane_m: float = Field(4.0, gt=0, description="r_out = -1 beyond this lateral offset")
+    out_of_lane_m: float = Field(
+        4.0, gt=0, description="r_out = -1 beyond this offset (or on an OFF_ROUTE end)"
+    )
     steer_weight: float = 5.0
     lateral_weight: float = 0.2
     constant: float
@@ -103,7 +105,10 @@ class WeightedSumReward(ExpertReward):
         steer = np.asarray(state.steer, dtype=np.float64)
         r_col = -np.atleast_1d(state.collided).astype(np.float64)
         r_fast = -(v_lon > p.max_speed_ms).astype(np.float64)
-        r_out = -(np.abs(state.lateral_offset_m) > p.out_of_lane_m).astype(np.float64)
+        off_lane = (np.abs(state.lateral_offset_m) > p.out_of_lane_m) | (
+            state.termination == Termination.OFF_ROUTE
+        )
+        r_out = -off_lane.astype(np.float64)
         r_lat = -np.abs(steer) * v_lon**2
         return (
             p.collision_weight * r_col

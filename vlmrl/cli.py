@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "vlmrl.rewards.cli",
     "vlmrl.vlm.cli",
     "vlmrl.envs.cli",
+    "vlmrl.rl.cli",
     "vlmrl.bench.cli",
 )
 

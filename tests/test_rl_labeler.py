@@ -1,0 +1,256 @@
+"""RewardLabeler and the labelled SB3 buffers: every transition labelled once and in order, the learner
+only ever samples labelled rows (across ring wrap-around), the queue applies back-pressure, and the
+rewards are exactly the reward method's values for the same inputs."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from vlmrl.envs.spaces import action_space, observation_space
+from vlmrl.envs.state import DrivingState
+from vlmrl.rewards import create_reward_method
+from vlmrl.rl.buffers import FRAME_INFO_KEY, STATE_INFO_KEY, LabelledReplayBuffer, LabelledRolloutBuffer
+from vlmrl.rl.labeler import RewardLabeler
+from vlmrl.vlm.open_clip_backend import TINY_TEST_ARCH, OpenClipEncoder
+
+OBS_SPACE = observation_space((2, 8, 8), 15)
+ACT_SPACE = action_space()
+
+
+def states(n: int, offset: int = 0) -> DrivingState:
+    """n distinct states: speed identifies the index (reward_fn5 pays speed/20 below 20 km/h)."""
+    state = DrivingState.zeros(n)
+    state.speed_kmh = ((np.arange(n) + offset) % 19 + 0.5).astype(float)
+    return state
+
+
+def one_state(index: int) -> DrivingState:
+    """A single-step state (0-d fields, as the env produces) for transition `index`."""
+    return DrivingState(**{name: value[0] for name, value in vars(states(1, index)).items()})
+
+
+def expected_fn5(index: np.ndarray) -> np.ndarray:
+    return ((np.asarray(index) % 19 + 0.5) / 20.0).astype(np.float32)
+
+
+class Recorder:
+    """A sink that keeps what it receives; `gate` (when set) holds the worker inside the sink."""
+
+    def __init__(self, gate: threading.Event | None = None) -> None:
+        self.keys: list[int] = []
+        self.rewards: list[float] = []
+        self.gate = gate
+
+    def __call__(self, keys, rewards, scores) -> None:
+        if self.gate is not None:
+            self.gate.wait()
+        self.keys.extend(keys.tolist())
+        self.rewards.extend(rewards.tolist())
+
+
+@pytest.fixture(scope="module")
+def tiny_encoder() -> OpenClipEncoder:
+    return OpenClipEncoder.random_init(TINY_TEST_ARCH, seed=0, device="cpu", precision="fp32")
+
+
+def test_every_transition_labelled_once_in_order_with_the_methods_values():
+    method = create_reward_method("reward_fn5")
+    sink = Recorder()
+    labeller = RewardLabeler(method, batch_size=16, capacity=64, sink=sink)
+    sizes = np.random.default_rng(0).integers(1, 7, 120)
+    start = 0
+    for size in sizes:
+        labeller.submit(np.arange(start, start + size), states(size, start))
+        start += size
+    labeller.flush()
+    labeller.close()
+    assert sink.keys == list(range(start))
+    np.testing.assert_allclose(sink.rewards, expected_fn5(np.arange(start)), rtol=1e-6)
+    assert labeller.labelled == labeller.submitted == start and labeller.lag == 0
+
+
+def test_vlm_rewards_equal_score_then_reward_on_the_same_frames(tiny_encoder):
+    method = create_reward_method("vlm_rl")
+    sink = Recorder()
+    labeller = RewardLabeler(method, tiny_encoder, batch_size=8, capacity=32, sink=sink)
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 256, (40, 64, 64, 3), dtype=np.uint8)
+    state = states(40)
+    for i in range(0, 40, 4):
+        labeller.submit(np.arange(i, i + 4), states(4, i), frames[i : i + 4])
+    labeller.flush()
+    labeller.close()
+    embeddings = tiny_encoder.encode_images(frames)
+    score = method.score(embeddings, method.embed_prompts(tiny_encoder))
+    expected = method.reward(score, state)
+    assert sink.keys == list(range(40))
+    np.testing.assert_allclose(sink.rewards, expected, atol=1e-5)
+    stats = labeller.stats()
+    assert stats["frames_per_second"] > 0 and {"score_mean", "score_min", "score_max"} <= stats.keys()
+
+
+def test_full_queue_blocks_the_submitter_until_a_batch_is_labelled():
+    gate = threading.Event()
+    sink = Recorder(gate)
+    labeller = RewardLabeler(create_reward_method("tirl"), batch_size=4, capacity=8, sink=sink)
+    labeller.submit(np.arange(4), states(4))  # the worker takes these and waits in the sink
+    labeller.submit(np.arange(4, 8), states(4))  # queue full: 8 transitions not yet labelled
+    blocked = threading.Thread(target=labeller.submit, args=(np.arange(8, 10), states(2)))
+    blocked.start()
+    time.sleep(0.3)
+    assert blocked.is_alive() and labeller.submitted == 8
+    gate.set()
+    blocked.join(timeout=5)
+    assert not blocked.is_alive() and labeller.submitted == 10
+    labeller.flush()
+    labeller.close()
+    assert sink.keys == list(range(10)) and labeller.submit_wait_s > 0.2
+
+
+def test_worker_error_reaches_the_training_thread():
+    def broken_sink(keys, rewards, scores):
+        raise ValueError("disk full")
+
+    labeller = RewardLabeler(create_reward_method("tirl"), batch_size=2, sink=broken_sink)
+    labeller.submit(np.arange(2), states(2))
+    with pytest.raises(RuntimeError, match="disk full"):
+        labeller.flush()
+
+
+def replay_step(row: int, n_envs: int):
+    """obs/next_obs whose state[0] carries the row number, and infos carrying the DrivingStates."""
+    obs = {key: np.zeros((n_envs, *space.shape), space.dtype) for key, space in OBS_SPACE.spaces.items()}
+    obs["state"][:, 0] = row
+    infos = [{STATE_INFO_KEY: one_state(row * n_envs + env)} for env in range(n_envs)]
+    actions = np.zeros((n_envs, 2), np.float32)
+    return obs, obs, actions, np.zeros(n_envs, np.float32), np.zeros(n_envs, np.float32), infos
+
+
+def test_replay_buffer_samples_only_labelled_rows_across_wrap_around():
+    n_envs = 2
+    buffer = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs)
+    size = buffer.buffer_size  # rows: SB3 sizes the buffer in transitions over all envs
+    assert size == 50
+    gate = threading.Event()
+    gate.set()
+    labeller = RewardLabeler(create_reward_method("reward_fn5"), batch_size=4, capacity=16)
+    buffer.attach(labeller)
+    sink = labeller.sink
+
+    def gated_sink(keys, rewards, scores):
+        gate.wait()
+        sink(keys, rewards, scores)
+
+    labeller.sink = gated_sink
+    for row in range(120):  # 2.4 laps of the ring
+        buffer.add(*replay_step(row, n_envs))
+    labeller.flush()
+    gate.clear()  # from now on labels are held back: new rows stay unlabelled
+    for row in range(120, 126):
+        buffer.add(*replay_step(row, n_envs))
+    first, end = buffer.labelled_rows()
+    assert (first, end) == (126 - size, 120)
+    for _ in range(20):
+        sample = buffer.sample(64)
+        rows = sample.observations["state"][:, 0].numpy().astype(int)
+        assert rows.min() >= first and rows.max() < end
+        # each sampled reward is the label of its own transition (one of the row's two envs)
+        reward = sample.rewards.numpy().ravel()
+        candidates = np.stack([expected_fn5(rows * n_envs), expected_fn5(rows * n_envs + 1)])
+        assert np.all(np.isclose(candidates, reward).any(axis=0))
+    gate.set()
+    labeller.flush()
+    assert buffer.labelled_rows() == (126 - size, 126)
+    positions = np.arange(126 - size, 126) % size
+    np.testing.assert_allclose(
+        buffer.rewards[positions],
+        expected_fn5(np.arange(126 - size, 126)[:, None] * n_envs + np.arange(n_envs)),
+    )
+    labeller.close()
+
+
+def test_replay_buffer_waits_for_the_first_labels_instead_of_sampling_placeholders():
+    buffer = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
+    gate = threading.Event()
+    labeller = RewardLabeler(create_reward_method("reward_fn5"), batch_size=1, capacity=8)
+    buffer.attach(labeller)
+    sink = labeller.sink
+    labeller.sink = lambda keys, rewards, scores: (gate.wait(), sink(keys, rewards, scores))
+    buffer.add(*replay_step(0, 1))
+    threading.Timer(0.3, gate.set).start()
+    started = time.perf_counter()
+    sample = buffer.sample(8)
+    assert time.perf_counter() - started > 0.2
+    np.testing.assert_allclose(sample.rewards.numpy().ravel(), expected_fn5(np.zeros(8, int)))
+    labeller.close()
+
+
+def test_replay_buffer_save_and_load_round_trip(tmp_path):
+    buffer = LabelledReplayBuffer(30, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
+    labeller = RewardLabeler(create_reward_method("reward_fn5"), batch_size=4, capacity=8)
+    buffer.attach(labeller)
+    for row in range(40):
+        buffer.add(*replay_step(row, 1))
+    labeller.flush()
+    buffer.save_to(tmp_path / "rb")
+    restored = LabelledReplayBuffer(30, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
+    restored.load_from(tmp_path / "rb")
+    assert (restored.pos, restored.full, restored.rows_added) == (buffer.pos, buffer.full, 40)
+    assert restored.labelled_rows() == buffer.labelled_rows() == (10, 40)
+    np.testing.assert_array_equal(restored.rewards, buffer.rewards)
+    np.testing.assert_array_equal(restored.observations["state"], buffer.observations["state"])
+    labeller.close()
+
+
+def rollout_infos(step: int, n_envs: int) -> list[dict]:
+    return [{STATE_INFO_KEY: one_state(step * n_envs + env)} for env in range(n_envs)]
+
+
+def test_rollout_labels_are_added_before_advantages_and_stale_ones_dropped():
+    n_envs, n_steps = 2, 16
+    buffer = LabelledRolloutBuffer(
+        n_steps, OBS_SPACE, ACT_SPACE, device="cpu", gamma=0.9, gae_lambda=1.0, n_envs=n_envs
+    )
+    gate = threading.Event()
+    labeller = RewardLabeler(create_reward_method("reward_fn5"), batch_size=4, capacity=64)
+    buffer.attach(labeller)
+    sink = labeller.sink
+    labeller.sink = lambda keys, rewards, scores: (gate.wait(), sink(keys, rewards, scores))
+    # an abandoned rollout: its labels arrive after reset() and must not land in the next one
+    for step in range(3):
+        buffer.submit_step(rollout_infos(100 + step, n_envs))
+    buffer.reset()
+    gate.set()
+    labeller.flush()
+    assert not buffer.labels.any()
+    obs = {key: np.zeros((n_envs, *space.shape), space.dtype) for key, space in OBS_SPACE.spaces.items()}
+    bootstrap = np.full(n_envs, 0.25, np.float32)  # what SB3 adds for a timeout: gamma * V(terminal obs)
+    for step in range(n_steps):
+        buffer.submit_step(rollout_infos(step, n_envs))
+        buffer.add(
+            obs, np.zeros((n_envs, 2)), bootstrap, np.zeros(n_envs), torch.zeros(n_envs), torch.zeros(n_envs)
+        )
+    buffer.compute_returns_and_advantage(torch.zeros(n_envs), np.ones(n_envs))
+    labels = expected_fn5(np.arange(n_steps)[:, None] * n_envs + np.arange(n_envs))
+    np.testing.assert_allclose(buffer.rewards, labels + bootstrap, rtol=1e-6)
+    # with gae_lambda = 1, zero values and dones at the end: the last step's return is its reward
+    np.testing.assert_allclose(buffer.returns[-1], labels[-1] + bootstrap, rtol=1e-6)
+    labeller.close()
+
+
+def test_frames_leave_the_infos_once_submitted(tiny_encoder):
+    buffer = LabelledReplayBuffer(10, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
+    labeller = RewardLabeler(create_reward_method("vlm_rl"), tiny_encoder, batch_size=2, capacity=4)
+    buffer.attach(labeller)
+    obs, next_obs, actions, rewards, dones, infos = replay_step(0, 1)
+    infos[0][FRAME_INFO_KEY] = np.zeros((32, 32, 3), np.uint8)
+    buffer.add(obs, next_obs, actions, rewards, dones, infos)
+    assert FRAME_INFO_KEY not in infos[0]
+    labeller.flush()
+    assert buffer.labelled_rows() == (0, 1)
+    labeller.close()

@@ -1,0 +1,122 @@
+"""SB3 SAC and PPO with labelled rewards, built from an ExperimentConfig.
+
+Both are SB3's own algorithms: SAC gets a replay buffer that samples labelled rows only; PPO gets a
+rollout buffer that waits for the rollout's labels before computing advantages, plus one hook that
+sends each step to the labeller before it is stored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.vec_env import VecEnv
+
+from vlmrl.config import ExperimentConfig
+from vlmrl.rl.buffers import LabelledReplayBuffer, LabelledRolloutBuffer
+from vlmrl.rl.extractor import BevStateExtractor
+from vlmrl.rl.labeler import RewardLabeler
+
+
+@dataclass(frozen=True)
+class DecaySchedule:
+    """The reference's learning-rate schedule: final + (start - final) * progress_remaining**power."""
+
+    start: float
+    final: float
+    power: float = 2.0
+
+    def __call__(self, progress_remaining: float) -> float:
+        return self.final + (self.start - self.final) * progress_remaining**self.power
+
+
+class LabelledSAC(SAC):
+    """SAC whose replay buffer gets its rewards from a RewardLabeler."""
+
+    replay_buffer: LabelledReplayBuffer
+
+    def attach_labeller(self, labeller: RewardLabeler) -> None:
+        self.replay_buffer.attach(labeller)
+
+
+class LabelledPPO(PPO):
+    """PPO whose rollouts are labelled by a RewardLabeler before returns and advantages are computed."""
+
+    rollout_buffer: LabelledRolloutBuffer
+
+    def attach_labeller(self, labeller: RewardLabeler) -> None:
+        self.rollout_buffer.attach(labeller)
+
+    def _update_info_buffer(self, infos: list[dict[str, Any]], dones: Any = None) -> None:
+        # Called once per collected step, right before the step is added to the rollout buffer.
+        super()._update_info_buffer(infos, dones)
+        self.rollout_buffer.submit_step(infos)
+
+
+def policy_kwargs(config: ExperimentConfig) -> dict[str, Any]:
+    algo = config.algo
+    kwargs: dict[str, Any] = {
+        "features_extractor_class": BevStateExtractor,
+        "features_extractor_kwargs": {
+            "features_dim": algo.features_dim,
+            "cnn_channels": list(algo.cnn_channels),
+            "autocast_bf16": algo.autocast_bf16,
+        },
+    }
+    if algo.name == "sac":
+        kwargs |= {"net_arch": list(algo.net_arch), "log_std_init": algo.sac.log_std_init}
+    else:
+        kwargs["net_arch"] = {"pi": list(algo.net_arch), "vf": list(algo.net_arch)}
+    return kwargs
+
+
+def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledSAC | LabelledPPO:
+    """A fresh SB3 model for the config's algorithm (labeller attached separately)."""
+    algo = config.algo
+    common = {
+        "policy": "MultiInputPolicy",
+        "env": env,
+        "gamma": algo.gamma,
+        "policy_kwargs": policy_kwargs(config),
+        "seed": config.seed,
+        "device": device,
+        "verbose": 0,
+    }
+    if algo.name == "sac":
+        sac = algo.sac
+        return LabelledSAC(
+            learning_rate=DecaySchedule(sac.learning_rate, sac.learning_rate_final, algo.lr_schedule_power),
+            buffer_size=sac.buffer_size,
+            learning_starts=sac.learning_starts,
+            batch_size=sac.batch_size,
+            tau=sac.tau,
+            train_freq=(sac.train_freq, "step"),
+            gradient_steps=sac.gradient_steps,
+            replay_buffer_class=LabelledReplayBuffer,
+            ent_coef=sac.ent_coef,
+            target_entropy=sac.target_entropy,
+            use_sde=sac.use_sde,
+            sde_sample_freq=sac.sde_sample_freq,
+            **common,
+        )
+    ppo = algo.ppo
+    return LabelledPPO(
+        learning_rate=DecaySchedule(ppo.learning_rate, ppo.learning_rate_final, algo.lr_schedule_power),
+        n_steps=ppo.n_steps,
+        batch_size=ppo.batch_size,
+        n_epochs=ppo.n_epochs,
+        gae_lambda=ppo.gae_lambda,
+        clip_range=ppo.clip_range,
+        ent_coef=ppo.ent_coef,
+        vf_coef=ppo.vf_coef,
+        max_grad_norm=ppo.max_grad_norm,
+        rollout_buffer_class=LabelledRolloutBuffer,
+        **common,
+    )
+
+
+def load_model(config: ExperimentConfig, path: str, env: VecEnv, device: str) -> LabelledSAC | LabelledPPO:
+    """A saved model, bound to `env`."""
+    cls = LabelledSAC if config.algo.name == "sac" else LabelledPPO
+    return cls.load(path, env=env, device=device)

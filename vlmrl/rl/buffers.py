@@ -1,0 +1,182 @@
+"""SB3 buffers whose rewards come from a RewardLabeler: the learner only ever sees labelled rewards.
+
+`LabelledReplayBuffer` (SAC) submits each stored row to the labeller and samples only rows whose
+rewards are back, handling the ring's wrap-around. `LabelledRolloutBuffer` (PPO) collects a rollout's
+labels and adds them to the rewards before returns and advantages are computed.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
+
+from vlmrl.envs.state import DrivingState
+from vlmrl.rl.labeler import RewardLabeler
+
+STATE_INFO_KEY = "state"  # the env's DrivingState after the step
+FRAME_INFO_KEY = "vlm_frame"  # the RGB frame after the step, added by `LabellingInputs` for VLM methods
+
+
+def pop_labelling_inputs(infos: list[dict[str, Any]]) -> tuple[DrivingState, np.ndarray | None]:
+    """The batched states and frames of one vec-env step; frames leave the infos (they are big)."""
+    state = DrivingState.stack([info[STATE_INFO_KEY] for info in infos])
+    frames = None
+    if FRAME_INFO_KEY in infos[0]:
+        frames = np.stack([info.pop(FRAME_INFO_KEY) for info in infos])
+    return state, frames
+
+
+class LabelledReplayBuffer(DictReplayBuffer):
+    """A DictReplayBuffer whose rewards are written by a labeller; `sample` draws labelled rows only.
+
+    Rows are numbered in storage order (`rows_added`); row g lives at position g % buffer_size and the
+    labeller returns rewards in that order, so the labelled rows still in the ring are the contiguous
+    range [max(0, rows_added - buffer_size), rows_labelled).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.rows_added = 0
+        self.transitions_labelled = 0
+        self.labeller: RewardLabeler | None = None
+
+    @property
+    def rows_labelled(self) -> int:
+        return self.transitions_labelled // self.n_envs
+
+    def attach(self, labeller: RewardLabeler) -> None:
+        """Route this buffer's transitions through `labeller` and its rewards back here."""
+        if labeller.capacity // self.n_envs + 1 >= self.buffer_size:
+            raise ValueError(
+                f"labeller queue ({labeller.capacity} transitions) must be shorter than the buffer "
+                f"({self.buffer_size} rows x {self.n_envs} envs)"
+            )
+        labeller.sink = self._write_rewards
+        self.labeller = labeller
+
+    def add(  # type: ignore[override]
+        self,
+        obs: dict[str, np.ndarray],
+        next_obs: dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        if self.labeller is None:
+            raise RuntimeError("LabelledReplayBuffer.add before attach(labeller)")
+        row = self.rows_added
+        super().add(obs, next_obs, action, np.zeros_like(reward), done, infos)  # placeholder, never sampled
+        self.rows_added += 1
+        state, frames = pop_labelling_inputs(infos)
+        self.labeller.submit(row * self.n_envs + np.arange(self.n_envs), state, frames)
+
+    def _write_rewards(self, keys: np.ndarray, rewards: np.ndarray, scores: np.ndarray | None) -> None:
+        rows, envs = np.divmod(keys, self.n_envs)
+        self.rewards[rows % self.buffer_size, envs] = rewards
+        self.transitions_labelled = int(keys[-1]) + 1  # keys arrive in order
+
+    def labelled_rows(self) -> tuple[int, int]:
+        """[first, end) global row numbers that are both in the ring and labelled."""
+        return max(0, self.rows_added - self.buffer_size), self.rows_labelled
+
+    def sample(self, batch_size: int, env: Any = None):  # type: ignore[override]
+        first, end = self.labelled_rows()
+        if end <= first:
+            if self.labeller is None:
+                raise RuntimeError("no labelled transitions to sample and no labeller attached")
+            self.labeller.wait_for((first + 1) * self.n_envs)
+            first, end = self.labelled_rows()
+        rows = np.random.randint(first, end, size=batch_size)
+        return self._get_samples(rows % self.buffer_size, env=env)
+
+    def save_to(self, directory: Path) -> None:
+        """Write the used rows (one .npy per array) and the counters; every stored row must be labelled."""
+        if self.rows_labelled != self.rows_added:
+            raise RuntimeError("flush the labeller before saving the replay buffer")
+        directory.mkdir(parents=True, exist_ok=True)
+        used = self.buffer_size if self.full else self.pos
+        for name, array in self._arrays().items():
+            np.save(directory / f"{name}.npy", array[:used])
+        meta = {"pos": self.pos, "full": self.full, "rows_added": self.rows_added, "n_envs": self.n_envs}
+        (directory / "buffer.json").write_text(json.dumps(meta))
+
+    def load_from(self, directory: Path) -> None:
+        """Restore what `save_to` wrote into this (same-shaped) buffer."""
+        meta = json.loads((directory / "buffer.json").read_text())
+        if meta["n_envs"] != self.n_envs:
+            raise ValueError(
+                f"replay buffer was saved with {meta['n_envs']} envs, this run has {self.n_envs}"
+            )
+        for name, array in self._arrays().items():
+            saved = np.load(directory / f"{name}.npy", mmap_mode="r")
+            if saved.shape[1:] != array.shape[1:] or len(saved) > len(array):
+                raise ValueError(
+                    f"replay buffer {name}: saved shape {saved.shape} does not fit {array.shape}"
+                )
+            array[: len(saved)] = saved
+        self.pos, self.full, self.rows_added = meta["pos"], meta["full"], meta["rows_added"]
+        self.transitions_labelled = self.rows_added * self.n_envs
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        arrays = {f"obs_{k}": v for k, v in self.observations.items()}
+        arrays |= {f"next_obs_{k}": v for k, v in self.next_observations.items()}
+        return arrays | {
+            "actions": self.actions,
+            "rewards": self.rewards,
+            "dones": self.dones,
+            "timeouts": self.timeouts,
+        }
+
+
+class LabelledRolloutBuffer(DictRolloutBuffer):
+    """A DictRolloutBuffer that adds the labeller's rewards before computing returns and advantages.
+
+    The env's own reward is 0 (`LabellingInputs`), so what SB3 stores is only its timeout bootstrap
+    (gamma * V(terminal obs)); the label is added on top. Keys carry the rollout's generation, so labels
+    of a rollout abandoned midway never leak into the next one.
+    """
+
+    GENERATION_SHIFT = 40
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self._lock = threading.Lock()
+        self.generation = 0
+        self.labeller: RewardLabeler | None = None
+        super().__init__(*args, **kwargs)
+
+    def attach(self, labeller: RewardLabeler) -> None:
+        labeller.sink = self._store_labels
+        self.labeller = labeller
+
+    def reset(self) -> None:
+        with self._lock:
+            super().reset()
+            self.labels = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
+            self.generation += 1
+
+    def submit_step(self, infos: list[dict[str, Any]]) -> None:
+        """Send the step about to be stored at `pos` to the labeller."""
+        if self.labeller is None:
+            raise RuntimeError("LabelledRolloutBuffer.submit_step before attach(labeller)")
+        state, frames = pop_labelling_inputs(infos)
+        flat = self.pos * self.n_envs + np.arange(self.n_envs)
+        self.labeller.submit((self.generation << self.GENERATION_SHIFT) + flat, state, frames)
+
+    def _store_labels(self, keys: np.ndarray, rewards: np.ndarray, scores: np.ndarray | None) -> None:
+        with self._lock:
+            current = (keys >> self.GENERATION_SHIFT) == self.generation
+            flat = keys[current] & ((1 << self.GENERATION_SHIFT) - 1)
+            self.labels.reshape(-1)[flat] = rewards[current]
+
+    def compute_returns_and_advantage(self, last_values: Any, dones: np.ndarray) -> None:
+        if self.labeller is None:
+            raise RuntimeError("LabelledRolloutBuffer needs attach(labeller) before computing returns")
+        self.labeller.flush()
+        self.rewards += self.labels
+        super().compute_returns_and_advantage(last_values, dones)

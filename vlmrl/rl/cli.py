@@ -1,0 +1,129 @@
+"""`vlmrl train`: train a policy with one of the paper's methods (SAC or PPO, labelled rewards)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+DEFAULT_CONFIG = "vlm_rl"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "train",
+        help="train a driving policy (default: VLM-RL with the offline VLM on the small shipped town)",
+        description="Train with SB3 SAC/PPO; rewards are labelled in batches off the critical path. "
+        "Writes config.yaml, progress.csv, TensorBoard events and checkpoints into the run folder.",
+    )
+    parser.add_argument("--config", help=f"shipped config name or YAML file (default: {DEFAULT_CONFIG})")
+    parser.add_argument("--list", action="store_true", help="list the shipped configs and exit")
+    parser.add_argument(
+        "--set", dest="sets", action="append", default=[], metavar="KEY=VALUE", help="override a config key"
+    )
+    parser.add_argument("--steps", type=int, help="total env steps (train.total_steps)")
+    parser.add_argument("--seed", type=int, help="random seed")
+    parser.add_argument("--n-envs", type=int, help="parallel environments (subprocesses when > 1)")
+    parser.add_argument("--run-dir", type=Path, help="run folder (default: runs/<config>-<time>)")
+    parser.add_argument(
+        "--resume", action="store_true", help="continue the run in --run-dir (replay buffer too)"
+    )
+    parser.add_argument(
+        "--profile", choices=("cpu", "gpu"), help="update-work sizing (default: gpu with CUDA, else cpu)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from vlmrl.errors import UserError
+
+    if args.list:
+        print_config_list()
+        return 0
+    for name in ("steps", "n_envs"):
+        value = getattr(args, name)
+        if value is not None and value < 1:
+            raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+    from vlmrl.rl.training import (
+        Trainer,
+        check_run_dir,
+        default_run_dir,
+        load_run_config,
+        resolve_config,
+    )
+
+    if args.resume:
+        if args.run_dir is None:
+            raise UserError("--resume needs --run-dir: the folder of the run to continue")
+        extra = [
+            flag
+            for flag, given in (
+                ("--config", args.config),
+                ("--set", args.sets),
+                ("--seed", args.seed),
+                ("--n-envs", args.n_envs),
+                ("--profile", args.profile),
+            )
+            if given
+        ]
+        if extra:
+            raise UserError(
+                f"--resume continues the saved config; drop {', '.join(extra)} (only --steps may change)"
+            )
+        check_run_dir(args.run_dir, resume=True)
+        config = load_run_config(args.run_dir, args.steps)
+        run_dir = args.run_dir
+    else:
+        config = resolve_config(
+            args.config or DEFAULT_CONFIG, args.sets, args.profile, args.steps, args.seed, args.n_envs
+        )
+        run_dir = args.run_dir or default_run_dir(config)
+        check_run_dir(run_dir, resume=False)
+    trainer = Trainer(config, run_dir, resume=args.resume, show_progress=not args.no_progress)
+    print(
+        f"vlmrl train: {config.name} ({config.algo.name.upper()}, reward {config.reward.method}, "
+        f"profile {config.profile.name}) -> {run_dir}",
+        file=sys.stderr,
+    )
+    summary = trainer.run()
+    metrics = " ".join(f"{k}={v:.3g}" for k, v in summary.metrics.items())
+    state = "interrupted" if summary.interrupted else "finished"
+    print(
+        f"vlmrl train: {state} at step {summary.steps} ({summary.env_steps_per_second:.1f} env steps/s); "
+        f"last {config.train.metrics_window} episodes: {metrics}",
+        file=sys.stderr,
+    )
+    if summary.interrupted:
+        print(
+            f"vlmrl train: checkpoint saved; continue with: vlmrl train --run-dir {run_dir} --resume",
+            file=sys.stderr,
+        )
+    return 0
+
+
+def print_config_list() -> None:
+    from vlmrl.config import list_configs, load_config
+
+    rows = []
+    for name in list_configs():
+        config = load_config(name)
+        rows.append(
+            (
+                name,
+                config.algo.name.upper(),
+                config.reward.method,
+                config.vlm.model if _needs_vlm(config) else "-",
+            )
+        )
+    width = max(len(r[0]) for r in rows)
+    print(f"{'config':<{width}}  algo  reward          vlm")
+    for name, algo, method, model in rows:
+        print(f"{name:<{width}}  {algo:<4}  {method:<14}  {model}")
+
+
+def _needs_vlm(config) -> bool:
+    from vlmrl.rewards import REGISTRY
+
+    cls = REGISTRY.get(config.reward.method)
+    return bool(cls and cls.needs_vlm)

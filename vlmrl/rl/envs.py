@@ -1,0 +1,76 @@
+"""Training environments: the DrivingEnv with what the labeller needs, vectorised for SB3.
+
+`LabellingInputs` zeroes the env's reward (the labeller supplies the real one) and, for methods that
+need a VLM, adds the step's RGB frame to `info` so that it reaches the labeller from any process.
+More than one env runs in subprocesses (SB3's SubprocVecEnv); those ignore Ctrl-C, which the training
+process handles (checkpoint, then a clean shutdown).
+"""
+
+from __future__ import annotations
+
+import signal
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+
+from vlmrl.config import ExperimentConfig
+from vlmrl.rl.buffers import FRAME_INFO_KEY
+
+
+class LabellingInputs(gym.Wrapper):
+    """Reward 0 (a placeholder until labelled) and, with `with_frames`, `info["vlm_frame"]` every step."""
+
+    def __init__(self, env: gym.Env, with_frames: bool) -> None:
+        super().__init__(env)
+        self.with_frames = with_frames
+
+    def step(self, action: Any):
+        obs, _, terminated, truncated, info = self.env.step(action)
+        if self.with_frames:
+            info[FRAME_INFO_KEY] = self.env.unwrapped.vlm_frame()
+        return obs, 0.0, terminated, truncated, info
+
+
+def build_env(config: ExperimentConfig, seed: int, with_frames: bool) -> gym.Env:
+    """One training env for the config's world, map and traffic."""
+    import vlmrl  # noqa: F401  (registers vlmrl/Driving-v0)
+
+    env = gym.make(
+        "vlmrl/Driving-v0",
+        map=config.env.map,
+        traffic=config.env.traffic,
+        world=config.env.world,
+        seed=seed,
+        disable_env_checker=True,
+    )
+    return LabellingInputs(env, with_frames)
+
+
+class EnvFactory:
+    """A picklable env constructor for one vec-env slot (SubprocVecEnv sends it to the worker)."""
+
+    def __init__(self, config: ExperimentConfig, seed: int, with_frames: bool, in_subprocess: bool) -> None:
+        self.config = config
+        self.seed = seed
+        self.with_frames = with_frames
+        self.in_subprocess = in_subprocess
+
+    def __call__(self) -> gym.Env:
+        if self.in_subprocess:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            import cv2
+
+            cv2.setNumThreads(1)
+        return build_env(self.config, self.seed, self.with_frames)
+
+
+def make_vec_env(config: ExperimentConfig, n_envs: int, with_frames: bool):
+    """n_envs envs seeded seed, seed+1, ...: in this process for one, in subprocesses for more."""
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    subprocess = n_envs > 1
+    factories: list[Callable[[], gym.Env]] = [
+        EnvFactory(config, config.seed + rank, with_frames, subprocess) for rank in range(n_envs)
+    ]
+    return SubprocVecEnv(factories) if subprocess else DummyVecEnv(factories)

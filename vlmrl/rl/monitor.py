@@ -1,0 +1,172 @@
+"""What a training run reports while it runs: episode metrics, labeller state, progress, checkpoints.
+
+`EpisodeTracker` turns each step's DrivingStates into finished-episode records and keeps the last
+`window` of them (the paper's training metrics are over the last 100 episodes). `TrainingCallback`
+feeds it from SB3, writes CSV/TensorBoard rows, draws the progress bar, saves checkpoints and stops the
+run cleanly when asked (Ctrl-C).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from vlmrl.eval.metrics import EpisodeAccumulator, EpisodeRecord, summarize
+from vlmrl.rl.buffers import STATE_INFO_KEY
+from vlmrl.rl.labeler import RewardLabeler
+
+PROGRESS_INTERVAL_S = 0.5
+RATE_WINDOW_S = 30.0  # env steps/s shown and logged is over about this much wall time
+
+
+class EpisodeTracker:
+    """Finished episodes of every env, the last `window` of them kept for the metrics."""
+
+    def __init__(self, n_envs: int, window: int = 100) -> None:
+        self.accumulators = [EpisodeAccumulator() for _ in range(n_envs)]
+        self.recent: deque[EpisodeRecord] = deque(maxlen=window)
+        self.episodes = 0
+
+    def observe(self, infos: list[dict[str, Any]], dones: np.ndarray) -> list[EpisodeRecord]:
+        finished = []
+        for accumulator, info, done in zip(self.accumulators, infos, dones, strict=True):
+            record = accumulator.step(info[STATE_INFO_KEY], bool(done))
+            if record is not None:
+                finished.append(record)
+        self.recent.extend(finished)
+        self.episodes += len(finished)
+        return finished
+
+    def metrics(self) -> dict[str, float]:
+        return summarize(list(self.recent))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "episodes": self.episodes,
+            "recent": [r.to_dict() for r in self.recent],
+            "accumulators": [a.state_dict() for a in self.accumulators],
+        }
+
+    def load_state_dict(self, saved: dict[str, Any]) -> None:
+        """Restore counters and the window; episodes cut by the checkpoint start afresh."""
+        self.episodes = int(saved["episodes"])
+        self.recent.clear()
+        self.recent.extend(EpisodeRecord(**r) for r in saved["recent"])
+        for accumulator, state in zip(self.accumulators, saved["accumulators"], strict=False):
+            accumulator.load_state_dict(state)
+
+
+class TrainingCallback(BaseCallback):
+    """Metrics, logs, progress bar, checkpoints and the clean stop of one training run."""
+
+    def __init__(
+        self,
+        tracker: EpisodeTracker,
+        labeller: RewardLabeler,
+        total_steps: int,
+        log_every: int,
+        checkpoint_every: int | None,
+        save_checkpoint: Callable[[int], None] | None,
+        show_progress: bool = True,
+    ) -> None:
+        super().__init__()
+        self.tracker = tracker
+        self.labeller = labeller
+        self.total_steps = total_steps
+        self.log_every = log_every
+        self.checkpoint_every = checkpoint_every
+        self.save_checkpoint = save_checkpoint
+        self.show_progress = show_progress
+        self.stop_requested = False
+        self.bar = None
+        self._rates: deque[tuple[float, int]] = deque()
+        self._last_draw = 0.0
+
+    def _on_training_start(self) -> None:
+        self.start_step = self.num_timesteps
+        self.start_time = time.perf_counter()
+        self.next_log = (self.num_timesteps // self.log_every + 1) * self.log_every
+        if self.checkpoint_every:
+            self.next_checkpoint = (self.num_timesteps // self.checkpoint_every + 1) * self.checkpoint_every
+        self._rates.append((self.start_time, self.num_timesteps))
+        if self.show_progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=self.total_steps,
+                initial=self.num_timesteps,
+                unit="step",
+                dynamic_ncols=True,
+                smoothing=0.05,
+                desc="train",
+            )
+            self.bar.set_postfix_str("starting")
+            self.bar.refresh()
+
+    def _on_step(self) -> bool:
+        self.tracker.observe(self.locals["infos"], self.locals["dones"])
+        now = time.perf_counter()
+        if now - self._rates[-1][0] >= 1.0:
+            self._rates.append((now, self.num_timesteps))
+            while len(self._rates) > 2 and now - self._rates[0][0] > RATE_WINDOW_S:
+                self._rates.popleft()
+        if self.num_timesteps >= self.next_log:
+            self.next_log += self.log_every
+            self.write_log_row()
+        if self.checkpoint_every and self.save_checkpoint and self.num_timesteps >= self.next_checkpoint:
+            self.next_checkpoint += self.checkpoint_every
+            self.save_checkpoint(self.num_timesteps)
+        if self.bar is not None and now - self._last_draw >= PROGRESS_INTERVAL_S:
+            self._last_draw = now
+            self.draw()
+        return not self.stop_requested
+
+    def _on_training_end(self) -> None:
+        self.write_log_row()
+        if self.bar is not None:
+            self.draw()
+            self.bar.close()
+
+    def env_steps_per_second(self) -> float:
+        (t0, s0), (t1, s1) = self._rates[0], (time.perf_counter(), self.num_timesteps)
+        return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
+
+    def lag_steps(self) -> float:
+        return self.labeller.lag / self.training_env.num_envs
+
+    def draw(self) -> None:
+        m = self.tracker.metrics()
+        shown = " ".join(
+            f"{k} {m[k]:.{d}f}" for k, d in (("AS", 1), ("RC", 2), ("CR", 2)) if not math.isnan(m[k])
+        )
+        self.bar.n = min(self.num_timesteps, self.total_steps)
+        self.bar.set_postfix_str(
+            f"ep {self.tracker.episodes} {shown} lag {self.lag_steps():.0f}".replace("  ", " ")
+        )
+
+    def write_log_row(self) -> None:
+        record = self.logger.record
+        for key, value in self.tracker.metrics().items():
+            record(f"metrics/{key}", value)
+        record("metrics/episodes", self.tracker.episodes)
+        stats = self.labeller.stats()
+        elapsed = max(time.perf_counter() - self.start_time, 1e-9)
+        record("labeller/lag_steps", self.lag_steps())
+        record("labeller/frames_per_second", stats["frames_per_second"])
+        record("labeller/busy_fraction", stats["busy_s"] / elapsed)
+        record("labeller/env_wait_s", stats["submit_wait_s"])
+        record("reward/mean", stats["reward_mean"])
+        record("reward/std", stats["reward_std"])
+        for key in ("score_mean", "score_std", "score_min", "score_max"):
+            if key in stats:
+                record(f"semantic/{key}", stats[key])
+        record("time/env_steps_per_second", self.env_steps_per_second())
+        record("time/elapsed_s", elapsed)
+        record("time/total_timesteps", self.num_timesteps)
+        self.logger.dump(self.num_timesteps)

@@ -1,0 +1,41 @@
+"""Hardware profiles: `gpu` keeps a method's file as written (the paper's settings); `cpu` sizes the
+update work for two CPU cores without changing the method (reward, observation, network, algorithm).
+
+The CPU profile's values were chosen by measuring env steps per second and learning per wall-clock
+minute on 2 cores (docs/results/README.md). The changes are recorded in the run's saved config under
+`profile.changes`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from vlmrl.errors import UserError
+
+PROFILES = ("cpu", "gpu")
+
+CPU_CHANGES: dict[str, dict[str, Any]] = {
+    "sac": {
+        "algo.autocast_bf16": True,
+        "algo.sac.batch_size": 64,
+        "algo.sac.gradient_steps": 8,
+        "algo.sac.learning_starts": 2_000,
+    },
+    "ppo": {
+        "algo.autocast_bf16": True,
+    },
+}
+
+
+def default_profile() -> str:
+    """`gpu` when CUDA is available, else `cpu`."""
+    import torch
+
+    return "gpu" if torch.cuda.is_available() else "cpu"
+
+
+def profile_changes(profile: str, algo_name: str) -> dict[str, Any]:
+    """The dotted-key overrides a profile applies to a config of algorithm `algo_name`."""
+    if profile not in PROFILES:
+        raise UserError(f"unknown profile {profile!r}: use one of {', '.join(PROFILES)}")
+    return dict(CPU_CHANGES[algo_name]) if profile == "cpu" else {}

@@ -1,0 +1,264 @@
+"""One training run: check the config can run, build env/model/labeller, learn, checkpoint, summarise.
+
+Run folder layout:
+  config.yaml                 the fully resolved config (profile and its changes included)
+  progress.csv, events.*      the metrics (CSV and TensorBoard)
+  checkpoints/model_N_steps.zip
+  last/                       model.zip, replay_buffer/ (SAC), trainer.json: what --resume continues
+Everything that can fail on bad input (unknown method, missing weights, unreachable CARLA, unknown map)
+is checked before anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from vlmrl.config import ExperimentConfig, dump_config, load_config
+from vlmrl.errors import UserError
+from vlmrl.rl.profiles import default_profile, profile_changes
+
+CONFIG_FILE = "config.yaml"
+LAST_DIR = "last"
+
+
+@dataclass
+class TrainingSummary:
+    """What a finished (or interrupted) run did, for the CLI and the benchmark."""
+
+    run_dir: str | None
+    steps: int
+    start_step: int
+    wall_s: float
+    env_steps_per_second: float
+    gradient_updates: int
+    updates_per_second: float
+    interrupted: bool
+    metrics: dict[str, float]
+    labeller: dict[str, float] = field(default_factory=dict)
+
+
+def resolve_config(
+    name_or_file: str | None,
+    sets: list[str] | None = None,
+    profile: str | None = None,
+    steps: int | None = None,
+    seed: int | None = None,
+    n_envs: int | None = None,
+) -> ExperimentConfig:
+    """File, then the profile's changes, then --set, then the explicit flags; the profile is recorded."""
+    sets = list(sets or [])
+    flags = [f"train.total_steps={steps}"] if steps is not None else []
+    flags += [f"seed={seed}"] if seed is not None else []
+    flags += [f"train.n_envs={n_envs}"] if n_envs is not None else []
+    as_written = load_config(name_or_file, sets + flags)
+    profile = profile or default_profile()
+    changes = profile_changes(profile, as_written.algo.name)
+    overrides = [f"{key}={json.dumps(value)}" for key, value in changes.items()]
+    config = load_config(name_or_file, overrides + sets + flags + [f"profile.name={profile}"])
+    dumped = config.model_dump()
+    config.profile.changes = {key: value for key, value in changes.items() if _lookup(dumped, key) == value}
+    return config
+
+
+def _lookup(data: dict[str, Any], dotted: str) -> Any:
+    for part in dotted.split("."):
+        data = data[part]
+    return data
+
+
+def default_run_dir(config: ExperimentConfig) -> Path:
+    return Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def check_run_dir(run_dir: Path, resume: bool) -> None:
+    if resume:
+        if not (run_dir / LAST_DIR / "model.zip").is_file():
+            raise UserError(f"nothing to resume in {run_dir}: it has no {LAST_DIR}/model.zip checkpoint")
+    elif run_dir.exists() and any(run_dir.iterdir()):
+        raise UserError(
+            f"run dir {run_dir} is not empty: pass --resume to continue it or choose another --run-dir"
+        )
+
+
+def load_run_config(run_dir: Path, steps: int | None) -> ExperimentConfig:
+    """The saved config of a run (its total steps raised to `steps` if given)."""
+    return load_config(
+        str(run_dir / CONFIG_FILE), [f"train.total_steps={steps}"] if steps is not None else []
+    )
+
+
+def check_runnable(config: ExperimentConfig):
+    """(reward method, encoder or None): everything a run needs from outside, or one UserError."""
+    from vlmrl.maps import load_map
+    from vlmrl.rewards import reward_method_from_config
+
+    method = reward_method_from_config(config)
+    if config.env.world == "carla":
+        from vlmrl.doctor import probe_carla
+
+        server = probe_carla(config.carla.host, config.carla.port)
+        if not server["reachable"]:
+            raise UserError(
+                f"config {config.name!r} needs a CARLA server at {config.carla.host}:{config.carla.port} "
+                f"({server.get('detail', 'not reachable')}): start one, or use --set env.world=sim"
+            )
+    else:
+        load_map(config.env.map)
+    encoder = None
+    if method.needs_vlm:
+        from vlmrl.vlm import load_encoder
+
+        encoder = load_encoder(config.vlm.model, device=config.vlm.device, batch_size=config.vlm.batch_size)
+    return method, encoder
+
+
+def resolve_device(name: str) -> str:
+    import torch
+
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return name
+
+
+class Trainer:
+    """Builds and runs one training run; `run()` returns its summary and leaves a resumable checkpoint."""
+
+    def __init__(
+        self,
+        config: ExperimentConfig,
+        run_dir: Path | None,
+        *,
+        resume: bool = False,
+        show_progress: bool = True,
+        checkpoints: bool = True,
+    ) -> None:
+        self.config = config
+        self.run_dir = run_dir
+        self.resume = resume
+        self.show_progress = show_progress
+        self.checkpoints = checkpoints and run_dir is not None
+        self.method, self.encoder = check_runnable(config)
+
+    def run(self) -> TrainingSummary:
+        import torch
+        from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
+
+        from vlmrl.rl.algorithms import LabelledSAC, build_model, load_model
+        from vlmrl.rl.envs import make_vec_env
+        from vlmrl.rl.labeler import RewardLabeler
+        from vlmrl.rl.logs import ResumableCsvFormat
+        from vlmrl.rl.monitor import EpisodeTracker, TrainingCallback
+
+        config, train = self.config, self.config.train
+        torch.set_num_threads(train.torch_threads or os.cpu_count() or 1)
+        device = resolve_device(train.device)
+        if self.run_dir is not None:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / CONFIG_FILE).write_text(dump_config(config))
+        env = make_vec_env(config, train.n_envs, with_frames=self.method.needs_vlm)
+        labeller = RewardLabeler(
+            self.method,
+            self.encoder,
+            batch_size=config.vlm.batch_size,
+            capacity=train.labeller_queue,
+            torch_threads=train.labeller_threads,
+        )
+        tracker = EpisodeTracker(train.n_envs, train.metrics_window)
+        last = self.run_dir / LAST_DIR if self.run_dir is not None else None
+        if self.resume:
+            model = load_model(config, str(last / "model.zip"), env, device)
+            tracker.load_state_dict(json.loads((last / "trainer.json").read_text()))
+        else:
+            model = build_model(config, env, device)
+        model.attach_labeller(labeller)
+        if self.resume and isinstance(model, LabelledSAC):
+            model.replay_buffer.load_from(last / "replay_buffer")
+        if self.run_dir is not None:
+            model.set_logger(
+                Logger(
+                    str(self.run_dir),
+                    [
+                        ResumableCsvFormat(str(self.run_dir / "progress.csv")),
+                        TensorBoardOutputFormat(str(self.run_dir)),
+                    ],
+                )
+            )
+        else:
+            model.set_logger(Logger(None, []))
+
+        def save_checkpoint(step: int) -> None:
+            (self.run_dir / "checkpoints").mkdir(exist_ok=True)
+            model.save(self.run_dir / "checkpoints" / f"model_{step}_steps.zip")
+            self._save_last(model, labeller, tracker)
+
+        callback = TrainingCallback(
+            tracker,
+            labeller,
+            total_steps=train.total_steps,
+            log_every=train.log_every,
+            checkpoint_every=train.checkpoint_every if self.checkpoints else None,
+            save_checkpoint=save_checkpoint if self.checkpoints else None,
+            show_progress=self.show_progress,
+        )
+        start_step = model.num_timesteps
+        start_updates = model._n_updates
+        previous_handler = signal.getsignal(signal.SIGINT)
+
+        def request_stop(signum: int, frame: Any) -> None:
+            callback.stop_requested = True
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C interrupts at once
+
+        signal.signal(signal.SIGINT, request_stop)
+        started = time.perf_counter()
+        try:
+            model.learn(
+                total_timesteps=max(train.total_steps - start_step, 0),
+                callback=callback,
+                log_interval=None,
+                reset_num_timesteps=not self.resume,
+            )
+            labeller.flush()
+            wall = time.perf_counter() - started
+            if self.checkpoints:
+                self._save_last(model, labeller, tracker)
+        finally:
+            signal.signal(signal.SIGINT, previous_handler)
+            labeller.close()
+            env.close()
+        steps = model.num_timesteps - start_step
+        updates = model._n_updates - start_updates
+        return TrainingSummary(
+            run_dir=str(self.run_dir) if self.run_dir is not None else None,
+            steps=model.num_timesteps,
+            start_step=start_step,
+            wall_s=wall,
+            env_steps_per_second=steps / wall if wall > 0 else 0.0,
+            gradient_updates=updates,
+            updates_per_second=updates / wall if wall > 0 else 0.0,
+            interrupted=callback.stop_requested,
+            metrics=tracker.metrics(),
+            labeller=labeller.stats(),
+        )
+
+    def _save_last(self, model, labeller, tracker) -> None:
+        """Model, replay buffer (SAC) and tracker state, swapped in atomically as `last/`."""
+        from vlmrl.rl.algorithms import LabelledSAC
+
+        labeller.flush()
+        last = self.run_dir / LAST_DIR
+        staging = self.run_dir / f"{LAST_DIR}.tmp"
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir()
+        model.save(staging / "model.zip")
+        if isinstance(model, LabelledSAC):
+            model.replay_buffer.save_to(staging / "replay_buffer")
+        (staging / "trainer.json").write_text(json.dumps(tracker.state_dict()))
+        shutil.rmtree(last, ignore_errors=True)
+        staging.rename(last)

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from vlmrl.vlm.encoder import Encoder, TextEmbeddingCache
+from vlmrl.vlm.sandbox import accepts_sandbox, load_sandbox_encoder
 
 if TYPE_CHECKING:
     from vlmrl.vlm.torch_encoder import Precision, ResizeMode
@@ -17,7 +18,9 @@ __all__ = ["BACKENDS", "Encoder", "TextEmbeddingCache", "load_encoder"]
 
 # Backends for models that open_clip cannot express, as (accepts(name), load(name, device, batch_size,
 # precision, resize_mode) -> Encoder), tried in order before open_clip; open_clip takes every other name.
-BACKENDS: list[tuple[Callable[[str], bool], Callable[..., Encoder]]] = []
+BACKENDS: list[tuple[Callable[[str], bool], Callable[..., Encoder]]] = [
+    (accepts_sandbox, load_sandbox_encoder)
+]
 
 
 def load_encoder(

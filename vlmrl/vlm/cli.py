@@ -9,11 +9,15 @@ import argparse
 import json
 from pathlib import Path
 
+from vlmrl.vlm.sandbox.cli import add_eval_parser, add_train_parser
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser("vlm", help="vision-language models: score prompts on images")
     vlm_sub = parser.add_subparsers(dest="vlm_command", metavar="COMMAND", required=True)
     add_score_command(vlm_sub)
+    add_train_parser(vlm_sub)
+    add_eval_parser(vlm_sub)
 
 
 def add_score_command(subparsers: argparse._SubParsersAction) -> None:

@@ -11,6 +11,7 @@ import numpy as np
 
 from vlmrl.render.frame import FrameRenderer
 from vlmrl.render.geometry import box_corners
+from vlmrl.sim.collisions import boxes_overlap
 from vlmrl.vlm.sandbox.captions import Place, Situation
 
 EGO_HALF_LENGTH_M = (2.1, 2.6)  # ranges sampled per scene, around the sim's car sizes
@@ -110,6 +111,9 @@ class SceneSampler:
             actor_extent = np.array([a[2] for a in actors])
         else:
             actor_xy, actor_yaw, actor_extent = np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2))
+        touching = _overlaps_ego(ego, ego_extent, actor_xy, actor_yaw, actor_extent)
+        if touching.any() != (situation in _COLLISIONS) or touching[1:].any():
+            return None  # a curve or the wobble made a near miss touch (or a crash miss): draw again
         return Scene(ego.xy, float(ego.yaw), ego_extent, actor_xy, actor_yaw, actor_extent, situation, place)
 
     def _partners(self, situation: Situation, ego: Pose, ego_extent: np.ndarray, rng) -> list | None:
@@ -205,6 +209,20 @@ class SceneSampler:
 
 
 _IMMINENT = (Situation.IMMINENT_REAR, Situation.IMMINENT_SIDE, Situation.IMMINENT_HEAD_ON)
+_COLLISIONS = (Situation.COLLISION_REAR, Situation.COLLISION_SIDE, Situation.COLLISION_HEAD_ON)
+
+
+def _overlaps_ego(ego: Pose, ego_extent, actor_xy, actor_yaw, actor_extent) -> np.ndarray:
+    """bool (A,): which vehicles overlap the ego box (the collision partner, if any, comes first)."""
+    n = len(actor_xy)
+    return boxes_overlap(
+        np.repeat(ego.xy[None], n, 0),
+        np.full(n, ego.yaw),
+        np.repeat(ego_extent[None], n, 0),
+        actor_xy,
+        actor_yaw,
+        actor_extent,
+    )
 
 
 def _forward(yaw: float) -> np.ndarray:

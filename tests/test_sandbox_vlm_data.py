@@ -1,0 +1,121 @@
+"""The sandbox VLM's training data: captions, evaluation goals kept out of them, labelled scenes, AUC."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vlmrl.sim.collisions import boxes_overlap
+from vlmrl.vlm.sandbox.captions import (
+    COLLISIONS,
+    GROUPS,
+    IMMINENT,
+    Place,
+    Situation,
+    caption_bank,
+    compatibility,
+    every_training_sentence,
+    expand,
+    normalise,
+)
+from vlmrl.vlm.sandbox.evaluate import load_goals, roc_auc
+
+
+def test_goal_sentences_appear_nowhere_in_training_captions():
+    goals = load_goals()
+    assert [g.name for g in goals][0] == "paper" and len(goals) == 4
+    assert goals[0].positive == "The road is clear with no car accidents"
+    assert goals[0].negative == "Two cars have collided with each other on the road"
+    sentences = every_training_sentence()
+    bank = [normalise(c.text) for c in caption_bank()]
+    for pair in goals:
+        for goal in (pair.positive, pair.negative):
+            wanted = normalise(goal)
+            assert wanted not in sentences, goal
+            assert not any(wanted in caption for caption in bank), goal
+
+
+def test_every_situation_and_place_has_many_fitting_captions():
+    bank = caption_bank()
+    fits = compatibility(bank)
+    assert len(bank) > 1000
+    assert len({c.text for c in bank}) == len(bank)
+    per_frame_kind = fits.sum(axis=0)  # (situations, places)
+    assert per_frame_kind.min() >= 40
+    # Collision captions never describe a clear road, and clear-road captions never a collision.
+    for k, caption in enumerate(bank):
+        said = set(GROUPS[caption.group].situations)
+        assert not (said & set(COLLISIONS) and Situation.CLEAR in said)
+        assert fits[k, Situation.CLEAR].any() == (Situation.CLEAR in said)
+
+
+def test_template_expansion_is_exhaustive_and_tidy():
+    assert expand("{A|The} car {|slowly }stops") == [
+        "A car stops",
+        "A car slowly stops",
+        "The car stops",
+        "The car slowly stops",
+    ]
+
+
+def test_place_phrases_bind_captions_to_their_place():
+    bank = caption_bank()
+    fits = compatibility(bank)
+    placed = [k for k, c in enumerate(bank) if c.place is Place.JUNCTION]
+    assert placed
+    assert not fits[placed][:, :, Place.ROAD].any()
+
+
+def test_roc_auc_matches_hand_computed_values():
+    assert roc_auc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])) == pytest.approx(0.75)
+    assert roc_auc(np.array([1.0, 1.0, 2.0]), np.array([0, 1, 1])) == pytest.approx(0.75)  # a tie counts half
+    assert roc_auc(np.array([3.0, 2.0]), np.array([0, 1])) == 0.0
+
+
+@pytest.fixture(scope="module")
+def sampler():
+    from vlmrl.maps import load_map
+    from vlmrl.vlm.sandbox.scenes import SceneSampler
+
+    return SceneSampler(load_map("grid_small"))
+
+
+def _ego_and_nearest(scene):
+    """(overlaps: bool, centre distance of the closest other vehicle) for a scene with actors."""
+    n = len(scene.actor_xy)
+    overlap = boxes_overlap(
+        np.repeat(scene.ego_xy[None], n, 0),
+        np.full(n, scene.ego_yaw_rad),
+        np.repeat(scene.ego_extent[None], n, 0),
+        scene.actor_xy,
+        scene.actor_yaw_rad,
+        scene.actor_extent,
+    )
+    return bool(overlap.any()), float(np.linalg.norm(scene.actor_xy - scene.ego_xy, axis=1).min())
+
+
+def test_scenes_set_up_the_situation_they_are_labelled_with(sampler):
+    rng = np.random.default_rng(0)
+    graph = sampler.graph
+    for _ in range(8):
+        for place in (Place.ROAD, Place.JUNCTION):
+            assert len(sampler.sample(Situation.CLEAR, place, rng).actor_xy) == 0
+            for situation in COLLISIONS:
+                scene = sampler.sample(situation, place, rng)
+                assert scene.place == place
+                assert _ego_and_nearest(scene)[0], situation.name
+            for situation in IMMINENT:
+                overlaps, distance = _ego_and_nearest(sampler.sample(situation, place, rng))
+                assert not overlaps and distance < 7.0, situation.name
+            overlaps, distance = _ego_and_nearest(sampler.sample(Situation.TRAFFIC, place, rng))
+            assert not overlaps and distance >= 10.0
+        off = sampler.sample(Situation.OFF_ROAD, Place.ROAD, rng)
+        near = graph.nearest(off.ego_xy[None])
+        assert near.distance_m[0] > graph.point_width[near.point[0]] / 2
+
+
+def test_scenes_render_and_are_reproducible(sampler):
+    first = sampler.render(sampler.sample(Situation.COLLISION_SIDE, Place.JUNCTION, np.random.default_rng(3)))
+    again = sampler.render(sampler.sample(Situation.COLLISION_SIDE, Place.JUNCTION, np.random.default_rng(3)))
+    assert first.shape == (224, 224, 3) and first.dtype == np.uint8
+    np.testing.assert_array_equal(first, again)

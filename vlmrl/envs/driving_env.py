@@ -19,6 +19,7 @@ The env's own reward is `reward_fn(state)` when given, else 0: rewards are compu
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -74,10 +75,10 @@ def parse_action(action: Any) -> tuple[float, float]:
     values = np.asarray(action, dtype=np.float64).reshape(-1)
     if values.shape != (2,):
         raise ValueError(f"action must have 2 values (steer, throttle/brake), got shape {np.shape(action)}")
-    if not np.all(np.isfinite(values)):
+    steer, pedal = float(values[0]), float(values[1])
+    if not (math.isfinite(steer) and math.isfinite(pedal)):
         raise ValueError(f"action must be finite, got {values.tolist()}")
-    steer, pedal = np.clip(values, -1.0, 1.0)
-    return float(steer), float(pedal)
+    return min(max(steer, -1.0), 1.0), min(max(pedal, -1.0), 1.0)
 
 
 class DrivingEnv(gym.Env):
@@ -133,6 +134,7 @@ class DrivingEnv(gym.Env):
             )
         self._pending_seed = seed  # used by the first reset() that is given no seed
         self._eval_cursor = 0
+        self._world_traffic: int | None = None
         self.snapshot = None
         self.tracker: RouteTracker | None = None
         self.plan: RoutePlan | None = None
@@ -145,13 +147,16 @@ class DrivingEnv(gym.Env):
             seed, self._pending_seed = self._pending_seed, None
         super().reset(seed=seed)
         options = options or {}
+        if self._world_traffic != self.n_vehicles:  # before reset, which (re)spawns the traffic from its seed
+            self.world.set_traffic(self.n_vehicles)
+            self._world_traffic = self.n_vehicles
         self.world.reset(int(self.np_random.integers(2**31 - 1)))
         start, goal = self._first_route(options)
         self._start_route(plan_route(self.graph, start, goal), (start, goal))
         x, y, yaw_deg = self.graph.spawn_points[start]
         self.world.spawn_ego(float(x), float(y), float(yaw_deg))
-        self.world.set_traffic(self.n_vehicles)
         self.snapshot = self.world.step(Control(0.0, 0.0, 1.0))
+        self.tracker.update(np.asarray(self.snapshot.ego_xy, dtype=np.float64))
         self.history.clear()
         self._distance_m = 0.0
         self._routes_done = 0
@@ -170,8 +175,8 @@ class DrivingEnv(gym.Env):
         """(start, goal) spawn indices: options["route"], the next eval route, or a random reachable pair."""
         if "route" in options:
             start, goal = (int(i) for i in options["route"])
-            self._check_spawn(start, "start")
-            self._check_spawn(goal, "goal")
+            self.check_spawn_index(start, "start")
+            self.check_spawn_index(goal, "goal")
             return start, goal
         if self.route_source == "eval":
             routes = eval_routes(self.graph)
@@ -194,7 +199,7 @@ class DrivingEnv(gym.Env):
             f"map {self.graph.name!r}: found no route of at least {MIN_ROUTE_M:.0f} m between spawn points"
         )
 
-    def _check_spawn(self, index: int, role: str) -> None:
+    def check_spawn_index(self, index: int, role: str) -> None:
         n = len(self.graph.spawn_points)
         if not 0 <= index < n:
             raise UserError(
@@ -223,6 +228,7 @@ class DrivingEnv(gym.Env):
                 continue
             if plan.length_m >= MIN_ROUTE_M:
                 self._start_route(plan, (None, goal))
+                self.tracker.update(np.asarray(self.snapshot.ego_xy, dtype=np.float64))
                 return True
         return False
 
@@ -234,7 +240,7 @@ class DrivingEnv(gym.Env):
         control = Control(steer=steer, throttle=max(pedal, 0.0), brake=max(-pedal, 0.0))
         self.snapshot = snap = self.world.step(control)
         ego_xy = np.array(snap.ego_xy, dtype=np.float64)
-        distance_step = float(np.linalg.norm(ego_xy - self._prev_xy))
+        distance_step = math.hypot(ego_xy[0] - self._prev_xy[0], ego_xy[1] - self._prev_xy[1])
         self._prev_xy = ego_xy
         self._distance_m += distance_step
         collision = self._ego_collision(snap)
@@ -284,8 +290,7 @@ class DrivingEnv(gym.Env):
     # ------------------------------------------------------------------ outputs
     def _record(self, snap) -> None:
         """Update the per-step accumulators: vehicle history, steering statistics, lateral-offset window."""
-        projection = self.tracker.projection or self.tracker.update(np.asarray(snap.ego_xy, dtype=np.float64))
-        self._lateral_history.append(projection.lateral_offset_m)
+        self._lateral_history.append(self.tracker.projection.lateral_offset_m)
         steer = float(snap.ego_control.steer)
         self._steer_count += 1
         self._steer_sum += steer
@@ -350,7 +355,7 @@ class DrivingEnv(gym.Env):
         if not in_corridor.any():
             return FRONT_DISTANCE_CAP_M
         gap = np.min(local[in_corridor, 0] - reach[in_corridor]) - ego_half_length
-        return float(np.clip(gap, 0.0, FRONT_DISTANCE_CAP_M))
+        return min(max(float(gap), 0.0), FRONT_DISTANCE_CAP_M)
 
     def _observation(self) -> dict[str, np.ndarray]:
         snap = self.snapshot

@@ -6,6 +6,7 @@ progress never jumps to a later part of a route that passes nearby, and never go
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -50,10 +51,12 @@ class RouteTracker:
 
     @property
     def progress(self) -> float:
-        """Fraction of the route done, in [0, 1]."""
+        """Fraction of the route done, in [0, 1] (1 once finished, i.e. within FINISH_MARGIN_M of the end)."""
         if self.projection is None or self.length_m <= 0:
             return 0.0
-        return float(np.clip(self.projection.progress_m / self.length_m, 0.0, 1.0))
+        if self.finished:
+            return 1.0
+        return min(max(self.projection.progress_m / self.length_m, 0.0), 1.0)
 
     @property
     def finished(self) -> bool:
@@ -79,7 +82,7 @@ class RouteTracker:
             progress_m=float(self._cum[self.segment] + t[best]),
             lateral_offset_m=lateral,
             route_yaw_rad=float(self._seg_yaw[self.segment]),
-            distance_to_end_m=float(np.linalg.norm(ego_xy - self.waypoints[-1])),
+            distance_to_end_m=math.hypot(*(ego_xy - self.waypoints[-1])),
         )
         return self.projection
 
@@ -102,7 +105,7 @@ class RouteTracker:
     def point_at(self, distance_m: float) -> np.ndarray:
         """World point `distance_m` further along the route than the ego's foot point (clamped at the end)."""
         base = self.projection.progress_m if self.projection is not None else 0.0
-        s = float(np.clip(base + distance_m, 0.0, self.length_m))
+        s = min(max(base + distance_m, 0.0), self.length_m)
         return np.array(
             [np.interp(s, self._cum, self.waypoints[:, 0]), np.interp(s, self._cum, self.waypoints[:, 1])]
         )

@@ -38,14 +38,10 @@ def observation_space(bev_shape: tuple[int, int, int], n_waypoints: int) -> spac
 
 
 def state_vector(steer: float, throttle: float, brake: float, speed_ms: float) -> np.ndarray:
-    return np.array(
-        [
-            np.clip(steer, -1, 1),
-            np.clip(throttle - brake, -1, 1),
-            np.clip(speed_ms / SPEED_SCALE_MS, 0, MAX_SCALED_SPEED),
-        ],
-        dtype=np.float32,
-    )
+    """The `state` observation (see the module docstring), each entry clipped to its bounds."""
+    pedal = min(max(throttle - brake, -1.0), 1.0)
+    speed = min(max(speed_ms / SPEED_SCALE_MS, 0.0), MAX_SCALED_SPEED)
+    return np.array([min(max(steer, -1.0), 1.0), pedal, speed], dtype=np.float32)
 
 
 def waypoint_array(ego_frame_points: np.ndarray) -> np.ndarray:

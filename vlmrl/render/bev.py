@@ -41,6 +41,7 @@ BEV_CHANNELS = (
     "vehicles_t-0",
     "ego",
 )
+EGO_CHANNEL = 7
 HISTORY_STEPS = (15, 10, 5, 0)  # steps back of each vehicle channel, oldest first
 ROUTE_WIDTH_M = 2.0
 ROUTE_BEHIND_POINTS = 3  # route waypoints kept behind the current one (so the band reaches the ego)
@@ -71,17 +72,19 @@ def compose(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
     return np.hstack([outer[:, :2] @ inner[:, :2], (outer[:, :2] @ inner[:, 2] + outer[:, 2])[:, None]])
 
 
-def fill_boxes(canvas: np.ndarray, corners_px: np.ndarray, value, size_px: int) -> None:
-    """Fill each box (N,4,2 view pixels) that touches the canvas."""
+def fill_boxes(canvases: list[np.ndarray], corners_px: np.ndarray, canvas_of_box: np.ndarray, value) -> None:
+    """Fill each box (N,4,2 view pixels) that touches its canvas (canvases[canvas_of_box[i]])."""
     if len(corners_px) == 0:
         return
+    size_h, size_w = canvases[0].shape[:2]
     lo, hi = corners_px.min(axis=1), corners_px.max(axis=1)
     visible = (
-        (hi[:, 0] >= -0.5) & (hi[:, 1] >= -0.5) & (lo[:, 0] <= size_px - 0.5) & (lo[:, 1] <= size_px - 0.5)
+        (hi[:, 0] >= -0.5) & (hi[:, 1] >= -0.5) & (lo[:, 0] <= size_w - 0.5) & (lo[:, 1] <= size_h - 0.5)
     )
-    fixed = np.round(corners_px[visible] * (1 << SUBPIXEL_BITS)).astype(np.int32)
-    for poly in fixed:
-        cv2.fillConvexPoly(canvas, poly, value, cv2.LINE_8, SUBPIXEL_BITS)
+    index = np.flatnonzero(visible)
+    fixed = np.round(corners_px[index] * (1 << SUBPIXEL_BITS)).astype(np.int32)
+    for poly, canvas in zip(fixed, canvas_of_box[index].tolist(), strict=True):
+        cv2.fillConvexPoly(canvases[canvas], poly, value, cv2.LINE_8, SUBPIXEL_BITS)
 
 
 class BevRenderer:
@@ -126,9 +129,10 @@ class BevRenderer:
             px = np.round(apply_affine(world_view, route) * (1 << SUBPIXEL_BITS)).astype(np.int32)
             thickness = max(1, round(ROUTE_WIDTH_M * self.spec.pixels_per_m))
             cv2.polylines(masks[2], [px.reshape(-1, 1, 2)], False, 255, thickness, cv2.LINE_8, SUBPIXEL_BITS)
-        for channel, corners in zip(range(3, 7), vehicles, strict=True):
-            fill_boxes(masks[channel], apply_affine(world_view, corners), 255, size)
-        fill_boxes(masks[7], apply_affine(world_view, ego_corners[None]), 255, size)
+        boxes = np.concatenate([*vehicles, ego_corners[None]])
+        channel = np.repeat(np.arange(3, 3 + len(vehicles) + 1), [*(len(v) for v in vehicles), 1])
+        channel[-1] = EGO_CHANNEL
+        fill_boxes(list(masks), apply_affine(world_view, boxes), channel, 255)
         return masks
 
     def _route_window(self, route_xy: np.ndarray, ego_xy: np.ndarray) -> slice:

@@ -62,6 +62,7 @@ class FrameRenderer:
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=OFF_ROAD,
         )
-        fill_boxes(frame, apply_affine(world_view, vehicles), VEHICLE, size)
-        fill_boxes(frame, apply_affine(world_view, ego_corners[None]), EGO, size)
+        canvases = [frame]
+        fill_boxes(canvases, apply_affine(world_view, vehicles), np.zeros(len(vehicles), np.int64), VEHICLE)
+        fill_boxes(canvases, apply_affine(world_view, ego_corners[None]), np.zeros(1, np.int64), EGO)
         return frame

@@ -1,0 +1,155 @@
+"""`vlmrl drive`: drive episodes with the autopilot or random actions, print results, record a video."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from vlmrl.errors import UserError
+
+POLICIES = ("autopilot", "random")
+ROUTE_SOURCES = ("eval", "random")
+TRAFFIC = ("empty", "regular", "dense")
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "drive",
+        help="drive episodes with the autopilot or random actions (results, optional video)",
+        description="Drive episodes on a map; each ends at its route's end (as in evaluation), so success is defined.",
+    )
+    parser.add_argument(
+        "--map", required=True, help="a shipped town name or a path to an OpenDRIVE .xodr file"
+    )
+    parser.add_argument(
+        "--policy", default="autopilot", help=f"one of {', '.join(POLICIES)} (default autopilot)"
+    )
+    parser.add_argument("--traffic", default="regular", help=f"one of {', '.join(TRAFFIC)} (default regular)")
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the world, the routes and the random policy"
+    )
+    parser.add_argument(
+        "--routes",
+        default="eval",
+        help="eval: the map's 10 evaluation routes; random: random spawn-point pairs",
+    )
+    parser.add_argument(
+        "--episodes", type=int, default=None, help="number of episodes (default: 10 eval, 1 random)"
+    )
+    parser.add_argument(
+        "--start", type=int, default=None, help="start spawn index (with --goal: drive that route)"
+    )
+    parser.add_argument("--goal", type=int, default=None, help="goal spawn index")
+    parser.add_argument(
+        "--video", default=None, metavar="OUT.mp4|OUT.gif", help="record BEV masks + RGB frame"
+    )
+    parser.add_argument("--json", action="store_true", help="print one JSON object with episodes and summary")
+    parser.set_defaults(func=run)
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """One-line errors for names and numbers argparse cannot check by itself."""
+    if args.policy not in POLICIES:
+        raise UserError(f"unknown policy {args.policy!r}: use one of {', '.join(POLICIES)}")
+    if args.traffic not in TRAFFIC:
+        raise UserError(f"unknown traffic density {args.traffic!r}: use one of {', '.join(TRAFFIC)}")
+    if args.routes not in ROUTE_SOURCES:
+        raise UserError(f"unknown route source {args.routes!r}: use one of {', '.join(ROUTE_SOURCES)}")
+    if args.episodes is not None and args.episodes < 1:
+        raise UserError(f"--episodes must be at least 1, got {args.episodes}")
+    if (args.start is None) != (args.goal is None):
+        raise UserError("give --start and --goal together (two spawn indices), or neither")
+
+
+def run(args: argparse.Namespace) -> int:
+    check_args(args)
+    from vlmrl.envs.video import check_video_path
+
+    video_path = check_video_path(args.video) if args.video else None
+
+    import numpy as np
+    from tqdm import tqdm
+
+    from vlmrl.envs.autopilot import Autopilot
+    from vlmrl.envs.factory import make_env
+    from vlmrl.envs.state import CollisionKind
+    from vlmrl.envs.video import VideoWriter
+    from vlmrl.render.panel import video_panel
+
+    env = make_env(args.map, args.traffic, eval_mode=True, seed=args.seed, routes=args.routes)
+    if args.start is not None:
+        env.check_spawn_index(args.start, "start")
+        env.check_spawn_index(args.goal, "goal")
+    n_episodes = args.episodes or (10 if args.routes == "eval" and args.start is None else 1)
+    env.action_space.seed(args.seed)
+    autopilot = Autopilot()
+    writer = VideoWriter(video_path, env.metadata["render_fps"]) if video_path else None
+    episodes = []
+    bar = tqdm(range(n_episodes), desc="episodes", unit="ep", file=sys.stderr, disable=n_episodes < 2)
+    for episode in bar:
+        options = {"route": (args.start, args.goal)} if args.start is not None else None
+        obs, info = env.reset(options=options)
+        done = False
+        while not done:
+            action = autopilot(env) if args.policy == "autopilot" else env.action_space.sample()
+            obs, _, terminated, truncated, info = env.step(action)
+            done = terminated or truncated
+            if writer is not None:
+                writer.add(
+                    video_panel(
+                        obs["bev"], env.vlm_frame(), caption(episode, env, info), bool(info["state"].collided)
+                    )
+                )
+        state = info["state"]
+        kind = CollisionKind(int(state.collision_kind))
+        episodes.append(
+            {
+                "route": [None if i is None else int(i) for i in env.route_pair],
+                "success": bool(state.success),
+                "collided": bool(state.collided),
+                "collision_kind": kind.name.lower() if kind != CollisionKind.NONE else None,
+                "distance_m": round(float(state.distance_driven_m), 2),
+                "routes_completed": round(float(state.routes_completed), 4),
+                "termination": info["termination"],
+                "time_s": round(float(env.snapshot.time_s), 2),
+            }
+        )
+    if writer is not None:
+        writer.close()
+    env.close()
+    summary = {
+        "success_rate": float(np.mean([e["success"] for e in episodes])),
+        "collision_rate": float(np.mean([e["collided"] for e in episodes])),
+        "episodes": len(episodes),
+        "map": env.graph.name,
+        "traffic": args.traffic,
+        "policy": args.policy,
+    }
+    if args.json:
+        print(json.dumps({"episodes": episodes, "summary": summary}))
+    else:
+        for i, e in enumerate(episodes):
+            print(
+                f"episode {i}: route {e['route'][0]}->{e['route'][1]}  {e['termination']:<10} "
+                f"success={e['success']!s:<5} distance={e['distance_m']:.0f} m  time={e['time_s']:.0f} s"
+                + (f"  collision={e['collision_kind']}" if e["collided"] else "")
+            )
+        print(f"success rate {summary['success_rate']:.2f}, collision rate {summary['collision_rate']:.2f}")
+        if video_path:
+            print(f"video: {video_path}")
+    return 0
+
+
+def caption(episode: int, env, info: dict) -> str:
+    """Speed, time and this step's events for the video strip."""
+    state = info["state"]
+    text = (
+        f"ep {episode}  t {env.snapshot.time_s:5.1f}s  {float(state.speed_kmh):4.1f} km/h  "
+        f"route {float(state.route_progress) * 100:3.0f}%  {float(state.distance_driven_m):4.0f} m"
+    )
+    if bool(state.collided):
+        text += "  COLLISION"
+    if "termination" in info:
+        text += f"  end: {info['termination']}"
+    return text

@@ -1,0 +1,60 @@
+"""Writing episode videos: .mp4 through OpenCV's FFmpeg backend, .gif through imageio (every 3rd frame)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vlmrl.errors import UserError
+
+GIF_STRIDE = 3  # a gif keeps every 3rd frame (5 fps) so that it stays small
+
+
+def check_video_path(path: str) -> Path:
+    """The output path if it ends in .mp4 or .gif and its folder exists."""
+    out = Path(path)
+    if out.suffix.lower() not in (".mp4", ".gif"):
+        raise UserError(f"--video {path}: the file must end in .mp4 or .gif")
+    if not out.parent.exists():
+        raise UserError(f"--video {path}: folder {out.parent} does not exist")
+    return out
+
+
+class VideoWriter:
+    """Collects RGB frames (H,W,3) uint8 and writes them at `fps` when closed."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        self.path = path
+        self.fps = fps
+        self._mp4: cv2.VideoWriter | None = None
+        self._gif_frames: list[np.ndarray] = []
+        self._count = 0
+
+    def add(self, rgb: np.ndarray) -> None:
+        if self.path.suffix.lower() == ".gif":
+            if self._count % GIF_STRIDE == 0:
+                self._gif_frames.append(rgb.copy())
+        else:
+            if self._mp4 is None:
+                height, width = rgb.shape[:2]
+                self._mp4 = cv2.VideoWriter(
+                    str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height)
+                )
+                if not self._mp4.isOpened():
+                    raise UserError(
+                        f"cannot write video {self.path}: OpenCV has no MP4 encoder here; use a .gif path"
+                    )
+            self._mp4.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        self._count += 1
+
+    def close(self) -> None:
+        if self._mp4 is not None:
+            self._mp4.release()
+        elif self._gif_frames:
+            import imageio.v3 as iio
+
+            iio.imwrite(
+                self.path, np.stack(self._gif_frames), duration=1000.0 * GIF_STRIDE / self.fps, loop=0
+            )

@@ -47,11 +47,19 @@ def test_drive_json_reports_episodes_and_summary(town02, short_pair, capsys):
     assert result["summary"]["success_rate"] == 1.0 and result["summary"]["collision_rate"] == 0.0
 
 
+def test_drive_random_policy_on_random_routes(town02, capsys):
+    argv = ["drive", "--map", town02, "--policy", "random", "--routes", "random", "--seed", "3", "--json"]
+    assert main(argv) == 0
+    (episode,) = json.loads(capsys.readouterr().out)["episodes"]
+    assert episode["termination"] in {"collision", "stalled", "route_end"}
+    assert episode["collided"] == (episode["termination"] == "collision")
+
+
 @pytest.mark.parametrize("suffix", ["gif", "mp4"])
 def test_drive_records_a_video(town02, short_pair, tmp_path, suffix, capsys):
     out = tmp_path / f"drive.{suffix}"
     start, goal = short_pair
-    argv = ["drive", "--map", town02, "--policy", "random", "--traffic", "regular", "--routes", "random"]
+    argv = ["drive", "--map", town02, "--traffic", "regular", "--routes", "random"]
     assert main([*argv, "--start", str(start), "--goal", str(goal), "--video", str(out)]) == 0
     assert out.stat().st_size > 1000
     if suffix == "gif":

@@ -114,7 +114,9 @@ class TrainConfig(Section):
     total_steps: int = Field(1_000_000, ge=1)
     n_envs: int = Field(1, ge=1, description="environments; more than one run in subprocesses")
     device: str = "auto"
-    torch_threads: int = Field(0, ge=0, description="learner threads; 0 = one per core")
+    torch_threads: int = Field(
+        1, ge=1, description="learner torch threads (more oversubscribes 2 cores next to the labeller)"
+    )
     labeller_threads: int = Field(1, ge=1, description="torch threads of the reward labeller")
     labeller_queue: int = Field(
         1024, ge=1, description="transitions waiting for a reward before the env waits"

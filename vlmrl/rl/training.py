@@ -12,7 +12,6 @@ is checked before anything is written.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import time
@@ -157,7 +156,7 @@ class Trainer:
         from vlmrl.rl.monitor import EpisodeTracker, TrainingCallback
 
         config, train = self.config, self.config.train
-        torch.set_num_threads(train.torch_threads or os.cpu_count() or 1)
+        torch.set_num_threads(train.torch_threads)
         device = resolve_device(train.device)
         if self.run_dir is not None:
             self.run_dir.mkdir(parents=True, exist_ok=True)

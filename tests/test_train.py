@@ -1,0 +1,204 @@
+"""`vlmrl train` end to end on the small shipped town with a tiny random-init encoder: SAC and PPO runs
+finish and write checkpoints and logs, --resume continues the step count and the replay buffer, Ctrl-C
+checkpoints, the CPU profile is recorded, and bad input is one line with exit code 2 and no files."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import yaml
+from stable_baselines3.common.save_util import load_from_zip_file
+
+from vlmrl.cli import main
+from vlmrl.rl.profiles import CPU_CHANGES
+from vlmrl.rl.training import resolve_config
+from vlmrl.vlm.open_clip_backend import TINY_TEST_ARCH, OpenClipEncoder
+
+SMALL_SAC = [
+    "algo.sac.learning_starts=100",
+    "algo.sac.train_freq=16",
+    "algo.sac.gradient_steps=2",
+    "algo.sac.batch_size=16",
+    "algo.sac.buffer_size=3000",
+    "train.checkpoint_every=150",
+    "train.log_every=50",
+    "train.labeller_queue=64",
+]
+SMALL_PPO = [
+    "algo.ppo.n_steps=64",
+    "algo.ppo.batch_size=32",
+    "algo.ppo.n_epochs=2",
+    "train.checkpoint_every=150",
+    "train.log_every=50",
+    "train.labeller_queue=64",
+]
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    encoder = OpenClipEncoder.random_init(TINY_TEST_ARCH, seed=0, device="cpu", precision="fp32")
+    return encoder.save_folder(tmp_path_factory.mktemp("encoder") / "tiny")
+
+
+def train(config: str, run_dir: Path, steps: int, sets: list[str], *extra: str) -> int:
+    argv = ["train", "--config", config, "--steps", str(steps), "--run-dir", str(run_dir), "--no-progress"]
+    for item in sets:
+        argv += ["--set", item]
+    return main(argv + list(extra))
+
+
+def saved_timesteps(path: Path) -> int:
+    data, _, _ = load_from_zip_file(path)
+    return int(data["num_timesteps"])
+
+
+def log_rows(run_dir: Path) -> list[dict[str, str]]:
+    with open(run_dir / "progress.csv") as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny_model):
+    run_dir = tmp_path / "sac"
+    sets = [f"vlm.model={tiny_model}", *SMALL_SAC]
+    assert train("vlm_rl", run_dir, 300, sets) == 0
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert saved["vlm"]["model"] == str(tiny_model) and saved["train"]["total_steps"] == 300
+    assert saved["profile"]["name"] in ("cpu", "gpu")
+    assert (run_dir / "checkpoints" / "model_150_steps.zip").is_file()
+    assert (run_dir / "checkpoints" / "model_300_steps.zip").is_file()
+    assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
+    first_steps = saved_timesteps(run_dir / "last" / "model.zip")
+    assert first_steps >= 300
+    buffer = json.loads((run_dir / "last" / "replay_buffer" / "buffer.json").read_text())
+    assert buffer["rows_added"] == first_steps
+    rows = log_rows(run_dir)
+    for key in (
+        "metrics/AS",
+        "metrics/RC",
+        "metrics/CR",
+        "metrics/TCF",
+        "labeller/lag_steps",
+        "semantic/score_mean",
+    ):
+        assert key in rows[-1]
+    assert "train/critic_loss" in rows[-1] and rows[-1]["train/critic_loss"] != ""
+    first_rows = len(rows)
+
+    assert main(["train", "--run-dir", str(run_dir), "--resume", "--steps", "450", "--no-progress"]) == 0
+    resumed_steps = saved_timesteps(run_dir / "last" / "model.zip")
+    assert resumed_steps >= 450
+    buffer = json.loads((run_dir / "last" / "replay_buffer" / "buffer.json").read_text())
+    assert buffer["rows_added"] == resumed_steps  # the saved buffer was continued, not refilled from 0
+    rows = log_rows(run_dir)
+    assert len(rows) > first_rows
+    assert float(rows[-1]["time/total_timesteps"]) >= 450 and float(rows[0]["time/total_timesteps"]) <= 100
+
+
+def test_ppo_run_writes_checkpoints_and_logs(tmp_path, tiny_model):
+    run_dir = tmp_path / "ppo"
+    assert train("vlm_rl_ppo", run_dir, 300, [f"vlm.model={tiny_model}", *SMALL_PPO]) == 0
+    assert (run_dir / "checkpoints" / "model_150_steps.zip").is_file()
+    assert saved_timesteps(run_dir / "last" / "model.zip") >= 300
+    rows = log_rows(run_dir)
+    assert rows[-1]["train/value_loss"] != "" and rows[-1]["semantic/score_mean"] != ""
+
+
+def test_cpu_profile_changes_are_applied_and_recorded():
+    cpu = resolve_config("vlm_rl", profile="cpu")
+    assert cpu.profile.name == "cpu" and cpu.profile.changes == CPU_CHANGES["sac"]
+    assert cpu.algo.sac.gradient_steps == CPU_CHANGES["sac"]["algo.sac.gradient_steps"]
+    gpu = resolve_config("vlm_rl", profile="gpu")
+    assert gpu.profile.changes == {} and gpu.algo.sac.gradient_steps == 64 and gpu.algo.sac.batch_size == 256
+    mine = resolve_config("vlm_rl", ["algo.sac.batch_size=32"], profile="cpu")
+    assert mine.algo.sac.batch_size == 32 and "algo.sac.batch_size" not in mine.profile.changes
+    assert resolve_config("vlm_rl_ppo", profile="cpu").profile.changes == CPU_CHANGES["ppo"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--config", "no_such_method", "--run-dir", "RUN"], "unknown config 'no_such_method'"),
+        (["--set", "reward.method=nope", "--run-dir", "RUN"], "unknown reward method 'nope'"),
+        (
+            ["--config", "chen_sac", "--set", "env.world=carla", "--set", "carla.port=9", "--run-dir", "RUN"],
+            "needs a CARLA server",
+        ),
+        (["--config", "vlm_rl_clip_bigg", "--run-dir", "RUN"], "ViT-bigG-14"),
+        (["--config", "chen_sac", "--set", "env.map=no_such_town", "--run-dir", "RUN"], "no_such_town"),
+        (["--config", "chen_sac", "--steps", "0", "--run-dir", "RUN"], "--steps must be at least 1"),
+        (["--resume"], "--resume needs --run-dir"),
+        (["--resume", "--run-dir", "RUN", "--seed", "3"], "drop --seed"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv, expected):
+    run_dir = tmp_path / "run"
+    started = time.perf_counter()
+    assert main(["train", *(str(run_dir) if a == "RUN" else a for a in argv)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("vlmrl: error:") and expected in err and "\n" not in err
+    assert not run_dir.exists()
+    assert time.perf_counter() - started < 30
+
+
+def test_non_empty_run_dir_without_resume_is_refused_untouched(tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "notes.txt").write_text("mine")
+    assert main(["train", "--config", "chen_sac", "--run-dir", str(run_dir)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "not empty" in err and "--resume" in err and "\n" not in err
+    assert [p.name for p in run_dir.iterdir()] == ["notes.txt"] and (
+        run_dir / "notes.txt"
+    ).read_text() == "mine"
+    assert main(["train", "--run-dir", str(run_dir), "--resume"]) == 2
+    assert "nothing to resume" in capsys.readouterr().err
+
+
+def test_list_prints_every_method_config(capsys):
+    assert main(["train", "--list"]) == 0
+    out = capsys.readouterr().out
+    for name in ("vlm_rl", "vlm_rl_ppo", "chen_sac", "tirl_ppo", "lord_speed", "vlm_rl_clip_bigg"):
+        assert f"\n{name} " in out
+
+
+def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+    run_dir = tmp_path / "interrupted"
+    command = [sys.executable, "-m", "vlmrl", "train", "--config", "chen_sac", "--run-dir", str(run_dir)]
+    command += ["--steps", "100000", "--no-progress"]
+    for item in [*SMALL_SAC, "train.checkpoint_every=100000"]:
+        command += ["--set", item]
+    process = subprocess.Popen(
+        command, stderr=subprocess.PIPE, text=True, env=os.environ | {"PYTHONUNBUFFERED": "1"}
+    )
+    deadline = time.monotonic() + 120
+    while not (run_dir / "progress.csv").is_file() or len(log_rows(run_dir)) < 2:
+        assert process.poll() is None and time.monotonic() < deadline
+        time.sleep(0.2)
+    process.send_signal(signal.SIGINT)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == 0, err
+    assert "interrupted at step" in err and "--resume" in err
+    steps = saved_timesteps(run_dir / "last" / "model.zip")
+    assert 100 <= steps < 100000
+    buffer = json.loads((run_dir / "last" / "replay_buffer" / "buffer.json").read_text())
+    assert buffer["rows_added"] in (steps - 1, steps)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("config", "sets"), [("vlm_rl", SMALL_SAC[:1]), ("vlm_rl_ppo", [])])
+def test_smoke_2000_steps(tmp_path, tiny_model, config, sets):
+    run_dir = tmp_path / config
+    assert (
+        train(config, run_dir, 2000, [f"vlm.model={tiny_model}", "train.checkpoint_every=1000", *sets]) == 0
+    )
+    assert (run_dir / "checkpoints" / "model_1000_steps.zip").is_file()
+    assert saved_timesteps(run_dir / "last" / "model.zip") >= 2000
+    assert float(log_rows(run_dir)[-1]["metrics/episodes"]) >= 1

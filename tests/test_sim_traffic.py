@@ -149,7 +149,7 @@ def test_a_vehicle_stuck_behind_the_ego_is_respawned_away_from_it():
     assert len(snap.actor_ids) == 1
     assert np.linalg.norm(snap.actor_xy[0] - snap.ego_xy) >= world.traffic.params.respawn_ego_distance_m
     assert world.stats["stuck_removals"] == 1
-    assert world.stats["max_stopped_s"] == pytest.approx(timeout, abs=0.1)
+    assert timeout < world.stats["max_stopped_s"] <= timeout + 1.0  # checked once a second
 
 
 def run_traffic(world: SimWorld, seed: int, n: int, steps: int) -> np.ndarray:

@@ -12,6 +12,9 @@ SPACING_M = 0.5  # resampling step along every lane
 CURVE_WINDOW_M = 2.0  # heading change is measured over +- this distance to estimate curvature
 CONFLICT_CLEARANCE_M = 2.6  # connector centre lines closer than this cannot be used at the same time
 SHARED_START_M = 0.75  # connectors whose first points are this close start from one lane (a diverge)
+SIBLING_CLEARANCE_M = 2.0  # diverging lanes share the road until their centre lines are this far apart
+ADVISORY_LOOKAHEAD_M = 25.0  # curves this far ahead on a lane lower the speed advised before them
+ADVISORY_DECEL_MS2 = 2.0
 
 
 class LaneTable:
@@ -45,7 +48,14 @@ class LaneTable:
             cap.append(_curve_speed(s_src, unwrapped, s_new, max_lateral_accel_ms2, max_speed_ms))
         self.xy = np.concatenate(xy)
         self.yaw = np.concatenate(yaw)
+        # Step to the next point (the last point of a lane steps nowhere), for one-op interpolation.
+        self.dxy = np.zeros_like(self.xy)
+        self.dxy[:-1] = self.xy[1:] - self.xy[:-1]
+        self.dyaw = np.zeros_like(self.yaw)
+        self.dyaw[:-1] = self.yaw[1:] - self.yaw[:-1]
         self.curve_speed = np.concatenate(cap)
+        self.advisory = _advisory_speed(self.curve_speed, self.offset, counts)
+        self.siblings, self.sibling_overlap = _siblings(self)
         self.live = _live_lanes(graph.successors, self.n_lanes)
         self.live_successors = [[b for b in graph.successors[a] if self.live[b]] for a in range(self.n_lanes)]
         self.conflict = self._conflict_matrix(graph)
@@ -63,9 +73,7 @@ class LaneTable:
     def pose(self, lane: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Centre-line position (...,2) and heading (...) at distance s along each lane (clamped)."""
         idx, frac = self.locate(lane, s)
-        xy = self.xy[idx] + (self.xy[idx + 1] - self.xy[idx]) * frac[..., None]
-        yaw = self.yaw[idx] + (self.yaw[idx + 1] - self.yaw[idx]) * frac
-        return xy, yaw
+        return self.xy[idx] + self.dxy[idx] * frac[..., None], self.yaw[idx] + self.dyaw[idx] * frac
 
     def lane_xy(self, lane: int) -> np.ndarray:
         """Resampled centre line of one lane (n,2)."""
@@ -109,6 +117,46 @@ def _curve_speed(
     span = np.minimum(s_new + CURVE_WINDOW_M, s_src[-1]) - np.maximum(s_new - CURVE_WINDOW_M, s_src[0])
     curvature = np.abs(ahead - behind) / np.maximum(span, 1e-3)
     return np.minimum(max_speed, np.sqrt(max_lat / np.maximum(curvature, 1e-6)))
+
+
+def _advisory_speed(curve_speed: np.ndarray, offset: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Highest speed at each point from which every curve within ADVISORY_LOOKAHEAD_M on the same lane
+    can still be taken, braking at ADVISORY_DECEL_MS2."""
+    lane_of = np.repeat(np.arange(len(counts)), counts)
+    last = (offset + counts - 1)[lane_of]
+    advisory = curve_speed.copy()
+    index = np.arange(len(curve_speed))
+    for step in range(1, int(ADVISORY_LOOKAHEAD_M / SPACING_M) + 1):
+        ahead = np.minimum(index + step, last)
+        reachable = np.sqrt(curve_speed[ahead] ** 2 + 2.0 * ADVISORY_DECEL_MS2 * SPACING_M * (ahead - index))
+        np.minimum(advisory, reachable, out=advisory)
+    return advisory
+
+
+def _siblings(table: LaneTable) -> tuple[np.ndarray, np.ndarray]:
+    """For each lane, the other lanes that start at the same point (diverging connectors) and for how
+    many metres their centre lines stay within SIBLING_CLEARANCE_M: (L, S) lane indices (-1 padded)
+    and (L, S) lengths."""
+    starts = table.xy[table.offset]
+    found: list[list[tuple[int, float]]] = [[] for _ in range(table.n_lanes)]
+    for a in range(table.n_lanes):
+        close = np.flatnonzero(np.linalg.norm(starts - starts[a], axis=1) < SHARED_START_M)
+        line_a = table.lane_xy(a)
+        for b in close:
+            if b == a:
+                continue
+            line_b = table.lane_xy(int(b))
+            dist = np.linalg.norm(line_a[:, None, :] - line_b[None, :, :], axis=-1).min(axis=1)
+            apart = np.flatnonzero(dist > SIBLING_CLEARANCE_M)
+            shared = (apart[0] if apart.size else len(line_a)) * SPACING_M
+            found[a].append((int(b), float(shared)))
+    width = max(1, max(len(f) for f in found))
+    lanes = np.full((table.n_lanes, width), -1, dtype=np.int64)
+    lengths = np.zeros((table.n_lanes, width))
+    for a, entries in enumerate(found):
+        for k, (b, shared) in enumerate(entries):
+            lanes[a, k], lengths[a, k] = b, shared
+    return lanes, lengths
 
 
 def _live_lanes(successors: list[list[int]], n_lanes: int) -> np.ndarray:
@@ -208,3 +256,53 @@ class ConnectorIndex:
             d2 = (self.points[k][:, 0] - x) ** 2 + (self.points[k][:, 1] - y) ** 2
             found.append(self.lanes[k][d2 < self.radius_m**2])
         return np.unique(np.concatenate(found))
+
+
+class LaneLocator:
+    """Finds the lane a box drives along (heading within ALIGN_DEG, centre within ALIGN_OFFSET_M of the
+    lane's centre line) from a grid of candidate lane points built once, so traffic can treat the ego
+    as a vehicle on a lane."""
+
+    ALIGN_DEG = 30.0
+    ALIGN_OFFSET_M = 1.2
+    CANDIDATES = 6
+
+    def __init__(self, table: LaneTable, cell_m: float = 1.0) -> None:
+        from scipy.spatial import cKDTree
+
+        self.table = table
+        self.cell_m = cell_m
+        reach = self.ALIGN_OFFSET_M + cell_m
+        self.origin = table.xy.min(axis=0) - reach
+        size = np.ceil((table.xy.max(axis=0) + reach - self.origin) / cell_m).astype(np.int64) + 1
+        gx, gy = np.meshgrid(np.arange(size[0]), np.arange(size[1]), indexing="ij")
+        centres = self.origin + (np.stack([gx.ravel(), gy.ravel()], axis=1) + 0.5) * cell_m
+        k = min(self.CANDIDATES, len(table.xy))
+        dist, idx = cKDTree(table.xy).query(centres, k=k, distance_upper_bound=reach + cell_m)
+        idx = np.where(np.isfinite(dist), idx, -1).reshape(size[0], size[1], k)
+        self.candidates = idx.astype(np.int32)
+        self.point_lane = np.repeat(np.arange(table.n_lanes), table.last_segment + 2)
+        self.cos_align = float(np.cos(np.radians(self.ALIGN_DEG)))
+
+    def locate(self, x: float, y: float, yaw_rad: float) -> tuple[int, float]:
+        """(lane, s) of the lane the pose drives along, or (-1, 0.0)."""
+        i = int((x - self.origin[0]) // self.cell_m)
+        j = int((y - self.origin[1]) // self.cell_m)
+        if not (0 <= i < self.candidates.shape[0] and 0 <= j < self.candidates.shape[1]):
+            return -1, 0.0
+        cand = self.candidates[i, j]
+        cand = cand[cand >= 0]
+        if cand.size == 0:
+            return -1, 0.0
+        point_yaw = self.table.yaw[cand]
+        dx, dy = x - self.table.xy[cand, 0], y - self.table.xy[cand, 1]
+        along = dx * np.cos(point_yaw) + dy * np.sin(point_yaw)
+        across = np.abs(dy * np.cos(point_yaw) - dx * np.sin(point_yaw))
+        ok = (np.cos(point_yaw - yaw_rad) > self.cos_align) & (across < self.ALIGN_OFFSET_M)
+        if not ok.any():
+            return -1, 0.0
+        best = int(np.argmin(np.where(ok, across + 0.1 * np.abs(along), np.inf)))
+        point = int(cand[best])
+        lane = int(self.point_lane[point])
+        s = (point - self.table.offset[lane]) * SPACING_M + float(along[best])
+        return lane, float(min(max(s, 0.0), self.table.length[lane]))

@@ -36,7 +36,12 @@ GROUP_GAP_M = 8.0  # connectors separated by a shorter ordinary lane are reserve
 SAMPLE_STEP_M = 2.0  # below the smallest inflated box length (about 4.6 m), so no box is stepped over
 N_SAMPLES = 15
 CONTACT_SLACK_M = 3.0  # pairs this much beyond touching before a step cannot touch after it
-DEADLOCK_CHECK_STEPS = 15
+DEADLOCK_GAP_M = 8.0  # only a leader this close blocks (a leader found around a loop does not)
+GRANT_EVERY_STEPS = 3  # junction grants are decided at 5 Hz
+MAINTENANCE_EVERY_STEPS = 15  # stuck / crashed / deadlocked vehicles are handled once a second
+LANE_KEY_SPAN_M = 1e5  # sort key = lane * span + s (every lane is shorter than the span)
+LEADER_COLUMNS = 6  # path lanes searched for a leader (Town02's shortest lane is 11 m: >= 55 m ahead)
+ADVISORY_DECEL_MS2 = 2.0  # deceleration assumed when slowing down for a curve ahead
 LOOKAHEAD_M = SAMPLE_STEP_M * (N_SAMPLES - 1)
 HEAD_DISTANCE_M = 6.0  # a queue head this close to its junction claims its turn
 ROW_SPAN_M = 1e7  # per-row offset that makes one searchsorted serve all paths
@@ -64,6 +69,7 @@ SLOT_ARRAYS = (
     "held_start",
     "held_end",
     "granted_at",
+    "path_start",
 )
 PARKED_XY = 1e7  # where empty slots sit, far from everything
 
@@ -93,7 +99,9 @@ class Obstacle:
     yaw_rad: float
     extent: np.ndarray  # (2,)
     speed_ms: float
-    connectors: np.ndarray  # int64 lanes
+    connectors: np.ndarray  # int64 connector lanes it stands on
+    lane: int = -1  # the lane it drives along (heading agrees, close to the centre), -1 if none
+    s: float = 0.0  # its distance along that lane
 
 
 class Traffic:
@@ -127,6 +135,7 @@ class Traffic:
         self.ids = np.full(n, -1, dtype=np.int64)
         self.path = np.zeros((n, PATH_LANES), dtype=np.int64)
         self.path_end = np.full((n, PATH_LANES), np.inf)
+        self.path_start = np.full((n, PATH_LANES), np.inf)
         self.path_count = np.zeros(n, dtype=np.int64)
         self.s = np.zeros(n)
         self.speed = np.zeros(n)
@@ -151,6 +160,7 @@ class Traffic:
         self._tick = 0
         self._upper = np.triu(np.ones((n, n + 1), dtype=bool), k=1)  # pairs (i, j > i), column n = the ego
         self._contact_pairs = (np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64))
+        self._rows = np.arange(n)[:, None]
 
     def add_slots(self, k: int) -> int:
         """Append k empty slots (keeping every vehicle); returns the first new slot."""
@@ -256,6 +266,7 @@ class Traffic:
             self.path_end[slot, count] = self.path_end[slot, count - 1] + self.table.length[lane]
             count += 1
         self.path_count[slot] = count
+        self.path_start[slot] = self.path_end[slot] - self.table.length[self.path[slot]]
 
     def _advance(self, slot: int, rng: np.random.Generator) -> bool:
         """Move a vehicle whose centre passed its lane's end onto the next lane; False at a dead end."""
@@ -308,21 +319,21 @@ class Traffic:
 
     def step(self, dt: float, time_s: float, rng: np.random.Generator, ego: Obstacle | None) -> dict:
         """Advance all vehicles by dt; returns this step's events (crash pairs, ego contacts, respawns)."""
+        self._tick += 1
         act = self.active
-        samples_xy, samples_yaw, curve_speed = self._sample_paths()
-        self._find_leaders(samples_xy, samples_yaw, ego)
-        line_gap = self._junction_control(time_s, ego)
+        self._path_leaders(ego)
+        if ego is not None and (ego.lane < 0 or ego.connectors.size):
+            self._geometric_leaders(ego)
+        self._contact_candidates(ego)
+        line_gap = self._junction_control(time_s, ego, grant=self._tick % GRANT_EVERY_STEPS == 0)
         gap = np.minimum(self.gap, line_gap)
         lead_speed = np.where(line_gap < self.gap, 0.0, self.lead_speed)
-        brake_room = np.maximum(self.sample_d - self.extent[:, :1], 0.0)
-        reachable = np.sqrt(curve_speed**2 + 2.0 * self.idm.comfort_decel_ms2 * brake_room).min(axis=1)
-        desired = np.minimum(self.desired, reachable)
+        desired = np.minimum(self.desired, self._curve_speed())
         accel = idm_accel(self.speed, desired, gap, self.speed - lead_speed, self.idm)
         speed = np.maximum(self.speed + accel * dt, 0.0)
         move = np.minimum(speed * dt, np.maximum(gap - 0.05, 0.0))
-        frozen = ~act | (self.crashed_until < np.inf)
-        move[frozen] = 0.0
-        self.speed = np.where(frozen, 0.0, move / dt)
+        move[~act | (self.crashed_until < np.inf)] = 0.0
+        self.speed = move * (1.0 / dt)
         self.s += move
         events = {"crashes": [], "ego_contacts": [], "respawned": 0, "stuck": 0, "deadlocks": 0}
         passed = np.flatnonzero(act & (self.s >= self.table.length[self.path[:, 0]]))
@@ -330,89 +341,145 @@ class Traffic:
             while self.active[slot] and self.s[slot] >= self.table.length[self.path[slot, 0]]:
                 if not self._advance(slot, rng):
                     self._respawn(slot, rng, ego, events)
-        lane0 = self.path[:, 0]
-        xy, yaw = self.table.pose(lane0, self.s)
+        xy, self.yaw = self.table.pose(self.path[:, 0], self.s)
         self.xy = np.where(self.active[:, None], xy, self.xy)
-        self.yaw = yaw
         self._release_grants(time_s)
         self._detect_collisions(time_s, ego, events)
-        self._remove_stuck(time_s, dt, rng, ego, events)
+        self.stopped_s = np.where(self.speed < STOPPED_MS, self.stopped_s + dt, 0.0)
+        self.stopped_s[~self.active] = 0.0
+        self.max_stopped_s = float(self.stopped_s.max(initial=0.0))
+        if self._tick % MAINTENANCE_EVERY_STEPS == 0:
+            self._maintain(time_s, dt * MAINTENANCE_EVERY_STEPS, rng, ego, events)
         return events
 
-    def _sample_paths(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Centre-line points, headings and curve speeds every SAMPLE_STEP_M ahead on each path (n,K)."""
-        n = self.n
-        dist = self.s[:, None] + self.sample_d[None, :]
-        # One searchsorted over all rows at once: rows are made disjoint by a large per-row offset.
-        row_offset = np.arange(n)[:, None] * ROW_SPAN_M
-        ends = np.minimum(self.path_end, ROW_SPAN_M * 0.5) + row_offset
-        flat = np.searchsorted(ends.ravel(), (dist + row_offset).ravel(), side="right")
-        k = np.minimum(flat.reshape(n, N_SAMPLES) - np.arange(n)[:, None] * PATH_LANES, PATH_LANES - 1)
-        k += np.arange(n)[:, None] * PATH_LANES
-        lane = self.path.ravel()[k]
-        end = self.path_end.ravel()[k]
-        length = self.table.length[lane]
-        finite = np.isfinite(end)
-        if finite.all():
-            start = end - length
-        else:  # past a dead end: measure from the last real lane's start
-            last = self.path_end[np.arange(n), self.path_count - 1][:, None]
-            start = np.where(finite, end, last) - length
-        idx, frac = self.table.locate(lane, dist - start)
-        xy = self.table.xy[idx] + (self.table.xy[idx + 1] - self.table.xy[idx]) * frac[..., None]
-        return xy, self.table.yaw[idx], self.table.curve_speed[idx]
+    def _path_leaders(self, ego: Obstacle | None) -> None:
+        """Leaders found in lane coordinates: the nearest vehicle ahead on the lanes of each path.
 
-    def _find_leaders(self, samples_xy: np.ndarray, samples_yaw: np.ndarray, ego: Obstacle | None) -> None:
-        """Nearest obstacle on each path: bumper gap, its index (n = the ego) and speed along the path."""
-        n = self.n
+        Vehicles (and the ego, when it drives along a lane) are sorted by (lane, s); one searchsorted
+        finds, for every path lane of every vehicle, the first vehicle on it (on its own lane: the first
+        one ahead of it). A vehicle on a lane that starts where a path lane starts (a diverging
+        connector) also counts on that path lane while it is still within their common first stretch.
+        """
+        n, table = self.n, self.table
         self.gap = np.full(n, np.inf)
         self.leader = np.full(n, -1, dtype=np.int64)
         self.lead_speed = np.zeros(n)
-        if ego is None:
-            obs_xy, obs_yaw, obs_ext, obs_speed = self.xy, self.yaw, self.extent, self.speed
-            valid = self.active
-        else:
-            obs_xy = np.concatenate([self.xy, ego.xy[None]])
-            obs_yaw = np.append(self.yaw, ego.yaw_rad)
-            obs_ext = np.concatenate([self.extent, ego.extent[None]])
-            obs_speed = np.append(self.speed, ego.speed_ms)
-            valid = np.append(self.active, True)
-        cos_o, sin_o = np.cos(obs_yaw), np.sin(obs_yaw)
-        radius = np.hypot(obs_ext[:, 0], obs_ext[:, 1])
-        dx = obs_xy[None, :, 0] - self.xy[:, None, 0]
-        dy = obs_xy[None, :, 1] - self.xy[:, None, 1]
-        ahead = dx * cos_o[:n, None] + dy * sin_o[:n, None]
-        dist2 = dx * dx + dy * dy
-        reach = LOOKAHEAD_M + radius[None, :] + self.extent[:, 1:2] + self.params.lateral_margin_m
-        near = (dist2 < reach * reach) & (ahead > -radius[None, :] - self.extent[:, :1])
-        near &= valid[None, :] & self.active[:, None]
-        near[np.arange(n), np.arange(n)] = False
-        touch = radius[:n, None] + radius[None, :] + CONTACT_SLACK_M
-        self._contact_pairs = np.nonzero(
-            (dist2 < touch * touch) & self._upper[:, : len(obs_xy)] & valid[None, :] & self.active[:, None]
+        lane0, s, half_length, speed = self.path[:, 0], self.s, self.extent[:, 0], self.speed
+        active = self.active
+        if ego is not None and ego.lane >= 0:
+            lane0 = np.append(lane0, ego.lane)
+            s = np.append(s, ego.s)
+            half_length = np.append(half_length, ego.extent[0])
+            speed = np.append(speed, ego.speed_ms)
+            active = np.append(active, True)
+        sib = table.siblings[lane0]
+        shared = (
+            (sib >= 0) & (s[:, None] - half_length[:, None] < table.sibling_overlap[lane0]) & active[:, None]
         )
-        rows, cols = np.nonzero(near)
+        owner = np.concatenate([np.flatnonzero(active), np.nonzero(shared)[0]])
+        if owner.size < 2:
+            return
+        keys = np.concatenate([lane0[active], sib[shared]]) * LANE_KEY_SPAN_M + s[owner]
+        order = np.argsort(keys)
+        keys, owner = keys[order], owner[order]
+        lanes = self.path[:, :LEADER_COLUMNS]
+        floor = np.full((n, LEADER_COLUMNS), -1.0)
+        floor[:, 0] = self.s
+        low = lanes * LANE_KEY_SPAN_M
+        found = np.minimum(np.searchsorted(keys, (low + floor).ravel(), side="right"), len(keys) - 1)
+        found = found.reshape(n, LEADER_COLUMNS)
+        hit_keys = keys[found]
+        on_lane = (hit_keys < low + LANE_KEY_SPAN_M) & (hit_keys > low + floor) & (owner[found] != self._rows)
+        column = np.argmax(on_lane, axis=1)
+        rows = np.flatnonzero(on_lane[self._rows[:, 0], column] & self.active)
         if rows.size == 0:
             return
-        c, s = cos_o[cols][:, None], sin_o[cols][:, None]
-        rel = samples_xy[rows] - obs_xy[cols][:, None, :]
-        along = rel[..., 0] * c + rel[..., 1] * s
-        across = rel[..., 1] * c - rel[..., 0] * s
-        inflate = self.extent[rows, 1] + self.params.lateral_margin_m
-        hit = (np.abs(along) < (obs_ext[cols, 0] + inflate)[:, None]) & (
-            np.abs(across) < (obs_ext[cols, 1] + inflate)[:, None]
+        column = column[rows]
+        entry = found[rows, column]
+        leader = owner[entry]
+        along = self.path_start[rows, column] + (keys[entry] - low[rows, column]) - self.s[rows]
+        self.gap[rows] = np.maximum(along - self.extent[rows, 0] - half_length[leader], 0.0)
+        self.leader[rows] = leader
+        self.lead_speed[rows] = speed[leader]
+
+    def _contact_candidates(self, ego: Obstacle | None) -> None:
+        """Pairs (i, j > i; j = n is the ego) close enough before the step to touch after it."""
+        if ego is None:
+            xy, radius, valid = self.xy, self._radius(), self.active
+        else:
+            xy = np.concatenate([self.xy, ego.xy[None]])
+            radius = np.append(self._radius(), np.hypot(*ego.extent))
+            valid = np.append(self.active, True)
+        dx = xy[None, :, 0] - self.xy[:, None, 0]
+        dy = xy[None, :, 1] - self.xy[:, None, 1]
+        touch = radius[: self.n, None] + radius[None, :] + CONTACT_SLACK_M
+        close = (dx * dx + dy * dy < touch * touch) & self._upper[:, : len(xy)] & valid[None, :]
+        close &= self.active[:, None]
+        self._contact_pairs = np.nonzero(close)
+
+    def _radius(self) -> np.ndarray:
+        return np.hypot(self.extent[:, 0], self.extent[:, 1])
+
+    def _curve_speed(self) -> np.ndarray:
+        """Speed from which each vehicle can still slow down comfortably for the curves of its next lanes."""
+        table = self.table
+        idx, _ = table.locate(self.path[:, 0], self.s)
+        limit = table.advisory[idx]
+        for k in (1, 2):
+            room = np.maximum(self.path_start[:, k] - self.s, 0.0)
+            entry = table.advisory[table.offset[self.path[:, k]]]
+            limit = np.minimum(limit, np.sqrt(entry * entry + 2.0 * ADVISORY_DECEL_MS2 * room))
+        return limit
+
+    def _sample_paths(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Centre-line points and headings every SAMPLE_STEP_M ahead on the paths of `rows` (R,K)."""
+        r = len(rows)
+        dist = self.s[rows, None] + self.sample_d[None, :]
+        # One searchsorted over all rows at once: rows are made disjoint by a large per-row offset.
+        row_offset = np.arange(r)[:, None] * ROW_SPAN_M
+        ends = np.minimum(self.path_end[rows], ROW_SPAN_M * 0.5) + row_offset
+        flat = np.searchsorted(ends.ravel(), (dist + row_offset).ravel(), side="right").reshape(r, N_SAMPLES)
+        k = np.minimum(flat - np.arange(r)[:, None] * PATH_LANES, PATH_LANES - 1)
+        lane = np.take_along_axis(self.path[rows], k, axis=1)
+        start = np.take_along_axis(self.path_start[rows], k, axis=1)
+        if not np.isfinite(start).all():  # past a dead end: measure from the last real lane's start
+            last = self.path_start[rows, self.path_count[rows] - 1][:, None]
+            start = np.where(np.isfinite(start), start, last)
+        idx, frac = self.table.locate(lane, dist - start)
+        return self.table.xy[idx] + self.table.dxy[idx] * frac[..., None], self.table.yaw[idx]
+
+    def _geometric_leaders(self, ego: Obstacle) -> None:
+        """The ego standing in a path where lane coordinates cannot place it (off a lane, in a junction):
+        points every SAMPLE_STEP_M along each nearby path are tested against the ego's inflated box."""
+        dx = ego.xy[0] - self.xy[:, 0]
+        dy = ego.xy[1] - self.xy[:, 1]
+        radius = float(np.hypot(*ego.extent))
+        reach = LOOKAHEAD_M + radius + self.extent[:, 1]
+        ahead = dx * np.cos(self.yaw) + dy * np.sin(self.yaw)
+        near = (dx * dx + dy * dy < reach * reach) & (ahead > -radius - self.extent[:, 0]) & self.active
+        rows = np.flatnonzero(near)
+        if rows.size == 0:
+            return
+        samples_xy, samples_yaw = self._sample_paths(rows)
+        cos_e, sin_e = np.cos(ego.yaw_rad), np.sin(ego.yaw_rad)
+        rel_x = samples_xy[..., 0] - ego.xy[0]
+        rel_y = samples_xy[..., 1] - ego.xy[1]
+        inflate = (self.extent[rows, 1] + self.params.lateral_margin_m)[:, None]
+        hit = (np.abs(rel_x * cos_e + rel_y * sin_e) < ego.extent[0] + inflate) & (
+            np.abs(rel_y * cos_e - rel_x * sin_e) < ego.extent[1] + inflate
         )
         first = np.argmax(hit, axis=1)
         keep = hit[np.arange(len(rows)), first]
         if not keep.any():
             return
-        rows, cols, first = rows[keep], cols[keep], first[keep]
-        path_yaw = samples_yaw[rows, first]
+        local, first = np.flatnonzero(keep), first[keep]
+        rows = rows[local]
+        path_yaw = samples_yaw[local, first]
         cos_p, sin_p = np.cos(path_yaw), np.sin(path_yaw)
-        offset = obs_xy[cols] - samples_xy[rows, first]
-        cos_rel = cos_o[cols] * cos_p + sin_o[cols] * sin_p
-        sin_rel = sin_o[cols] * cos_p - cos_o[cols] * sin_p
-        half_along = obs_ext[cols, 0] * np.abs(cos_rel) + obs_ext[cols, 1] * np.abs(sin_rel)
+        offset = ego.xy[None, :] - samples_xy[local, first]
+        cos_rel = cos_e * cos_p + sin_e * sin_p
+        sin_rel = sin_e * cos_p - cos_e * sin_p
+        half_along = ego.extent[0] * np.abs(cos_rel) + ego.extent[1] * np.abs(sin_rel)
         gaps = (
             self.sample_d[first]
             + offset[:, 0] * cos_p
@@ -420,16 +487,14 @@ class Traffic:
             - half_along
             - self.extent[rows, 0]
         )
-        order = np.lexsort((gaps, rows))
-        rows, cols, gaps, cos_rel = rows[order], cols[order], gaps[order], cos_rel[order]
-        first_of_row = np.ones(len(rows), dtype=bool)
-        first_of_row[1:] = rows[1:] != rows[:-1]
-        rows, cols = rows[first_of_row], cols[first_of_row]
-        self.gap[rows] = np.maximum(gaps[first_of_row], 0.0)
-        self.leader[rows] = cols
-        self.lead_speed[rows] = np.maximum(obs_speed[cols] * cos_rel[first_of_row], 0.0)
+        gaps = np.maximum(gaps, 0.0)
+        closer = gaps < self.gap[rows]
+        rows = rows[closer]
+        self.gap[rows] = gaps[closer]
+        self.leader[rows] = self.n
+        self.lead_speed[rows] = np.maximum(ego.speed_ms * cos_rel[closer], 0.0)
 
-    def _junction_control(self, time_s: float, ego: Obstacle | None) -> np.ndarray:
+    def _junction_control(self, time_s: float, ego: Obstacle | None, grant: bool) -> np.ndarray:
         """Grant junction crossings first come, first served; returns each vehicle's stop-line gap.
 
         A vehicle asks once it is within braking distance + a margin of its next crossing. The queue head
@@ -440,6 +505,8 @@ class Traffic:
         braking = self.speed**2 / (2.0 * self.idm.comfort_decel_ms2) + self.speed * self.idm.time_headway_s
         asking = self.active & (self.held[:, 1, 0] < 0) & (to_line < braking + self.params.approach_margin_m)
         line_gap = np.where(asking, np.maximum(to_line, 0.0), np.inf)
+        if not grant:  # grants are decided every GRANT_EVERY_STEPS steps; stop lines hold in between
+            return line_gap
         candidates = np.flatnonzero(asking)
         if candidates.size == 0:
             self.arrival[:] = np.inf
@@ -494,13 +561,16 @@ class Traffic:
         self._refresh_next_group(slot)
 
     def _release_grants(self, time_s: float) -> None:
-        """Free crossings whose vehicle's rear has left them; take back stale grants of stopped vehicles."""
+        """Free the crossings whose vehicle's rear has left them."""
         rear = self.s - self.extent[:, 0]
         done = (self.held[:, 0, 0] >= 0) & (rear >= self.held_end[:, 0])
         for slot in np.flatnonzero(done):
             self._drop_first_hold(slot)
             if self.held[slot, 0, 0] >= 0 and rear[slot] >= self.held_end[slot, 0]:
                 self._drop_first_hold(slot)
+
+    def _revoke_stale_grants(self, time_s: float) -> None:
+        """Take grants back from vehicles that stopped before reaching their crossing (let others go)."""
         stale = (
             (self.held[:, 0, 0] >= 0)
             & (self.s + self.extent[:, 0] < self.held_start[:, 0] - 0.5)
@@ -535,6 +605,11 @@ class Traffic:
             xy = np.concatenate([self.xy, ego.xy[None]])
             yaw = np.append(self.yaw, ego.yaw_rad)
             ext = np.concatenate([self.extent, ego.extent[None]])
+        reach = np.hypot(ext[rows, 0], ext[rows, 1]) + np.hypot(ext[cols, 0], ext[cols, 1])
+        close = ((xy[rows] - xy[cols]) ** 2).sum(axis=1) < reach * reach
+        if not close.any():
+            return
+        rows, cols = rows[close], cols[close]
         hit = boxes_overlap(xy[rows], yaw[rows], ext[rows], xy[cols], yaw[cols], ext[cols])
         for i, j in zip(rows[hit].tolist(), cols[hit].tolist(), strict=True):
             if not self.active[i] or (j < self.n and not self.active[j]):
@@ -547,25 +622,20 @@ class Traffic:
                 if self.crashed_until[k] == np.inf:
                     self.crashed_until[k] = time_s + self.params.crash_freeze_s
 
-    def _remove_stuck(
-        self, time_s: float, dt: float, rng: np.random.Generator, ego: Obstacle | None, events: dict
+    def _maintain(
+        self, time_s: float, elapsed_s: float, rng: np.random.Generator, ego: Obstacle | None, events: dict
     ) -> None:
-        """Count stopped time; respawn crashed (after their freeze), stuck and deadlocked vehicles."""
-        stopped = self.active & (self.speed < STOPPED_MS)
-        self.stopped_s = np.where(stopped, self.stopped_s + dt, 0.0)
-        self.max_stopped_s = float(self.stopped_s.max(initial=0.0))
+        """Respawn crashed (after their freeze), stuck and deadlocked vehicles; take back stale grants."""
         leaving = self.active & (self.crashed_until <= time_s)
         stuck = self.active & (self.stopped_s > self.params.stuck_timeout_s) & ~leaving
         events["stuck"] += int(stuck.sum())
-        self._tick += 1
-        cyclic = (
-            self._deadlocked() if self._tick % DEADLOCK_CHECK_STEPS == 0 else np.zeros(self.n, dtype=bool)
-        )
+        cyclic = self._deadlocked() & ~leaving & ~stuck
         events["deadlocks"] += int(cyclic.sum())
         for slot in np.flatnonzero(leaving | stuck | cyclic):
             self._respawn(slot, rng, ego, events)
+        self._revoke_stale_grants(time_s)
         for slot in np.flatnonzero(~self.active) if not self.active.all() else ():
-            if rng.random() < dt:  # retry empty slots about once a second
+            if rng.random() < elapsed_s:  # retry empty slots about once a second
                 self._respawn(slot, rng, ego, events)
 
     def _deadlocked(self) -> np.ndarray:
@@ -575,6 +645,7 @@ class Traffic:
             & (self.stopped_s > self.params.deadlock_s)
             & (self.leader >= 0)
             & (self.leader < self.n)
+            & (self.gap < DEADLOCK_GAP_M)
         )
         if waiting.sum() < 2:
             return np.zeros(self.n, dtype=bool)

@@ -16,7 +16,7 @@ import numpy as np
 from vlmrl.envs.state import CollisionKind
 from vlmrl.sim.dynamics import EgoParams, EgoState, step_bicycle
 from vlmrl.sim.idm import IdmParams
-from vlmrl.sim.lanes import ConnectorIndex, DrivableMask, LaneTable
+from vlmrl.sim.lanes import ConnectorIndex, DrivableMask, LaneLocator, LaneTable
 from vlmrl.sim.traffic import Obstacle, Traffic, TrafficParams
 
 DT = 1.0 / 15.0
@@ -123,6 +123,7 @@ class SimWorld:
         self.table = LaneTable(graph)
         self.drivable = DrivableMask(graph, self.table, off_road_margin_m)
         self.connectors = ConnectorIndex(graph, self.table)
+        self.locator = LaneLocator(self.table)
         self.traffic = Traffic(
             self.table,
             graph.spawn_lane,
@@ -182,8 +183,12 @@ class SimWorld:
                 self.dt,
             )
             centre = self._ego_centre()
-            lanes = self.connectors.lanes_at(float(centre[0]), float(centre[1]))
-            obstacle = Obstacle(centre, self.ego.yaw_rad, self.ego_extent, self.ego.speed_ms, lanes)
+            x, y = float(centre[0]), float(centre[1])
+            lane, s = self.locator.locate(x, y, self.ego.yaw_rad)
+            connectors = self.connectors.lanes_at(x, y)
+            obstacle = Obstacle(
+                centre, self.ego.yaw_rad, self.ego_extent, self.ego.speed_ms, connectors, lane, s
+            )
         self.time_s += self.dt
         self.frame += 1
         events = self.traffic.step(self.dt, self.time_s, self.rng, obstacle)

@@ -1,0 +1,222 @@
+"""Simulator speed and traffic sanity: env steps/s with BEV observations, world ms/step, crashes and gridlock.
+
+Three measurements in one run, all on one process:
+1. traffic only (no ego) for --steps steps: world ms/step, background collisions per 1,000 steps and
+   the longest time any vehicle stood still (measured before any respawn);
+2. the full env step (DrivingEnv on the same map and traffic, the autopilot driving the ego): env.step
+   time with its BEV observation, split into world and BEV time, plus the RGB frame for the VLM;
+3. with --vs highway-env: highway-env's intersection-v1 at 15 Hz with continuous actions and the same
+   vehicle count, timed step by step in the same run.
+Policy time and resets are not counted; every number is wall-clock time of the step calls themselves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from vlmrl.errors import UserError
+
+TARGET_ENV_STEPS_PER_S = 1000.0
+TARGET_RATIO_VS_HIGHWAY_ENV = 10.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--map", default=None, help="a shipped town's name or an .xodr path (default: the config's)"
+    )
+    parser.add_argument("--vehicles", type=int, default=20, help="background vehicles (default 20)")
+    parser.add_argument(
+        "--steps", type=int, default=10000, help="traffic-only steps for the sanity run (default 10000)"
+    )
+    parser.add_argument("--env-steps", type=int, default=3000, help="timed DrivingEnv steps (default 3000)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--vs", choices=["highway-env"], default=None, help="also time a peer simulator")
+    parser.add_argument("--vs-steps", type=int, default=1000, help="timed steps of the peer (default 1000)")
+
+
+class _Timed:
+    """Wraps an object and accumulates the wall time spent in one of its methods (delegating the rest)."""
+
+    def __init__(self, inner: Any, method: str) -> None:
+        self._inner = inner
+        self._method = getattr(inner, method)
+        self.seconds = 0.0
+        self.calls = 0
+        self.counting = True
+        setattr(self, method, self._call)
+
+    def _call(self, *args, **kwargs):
+        start = time.perf_counter()
+        try:
+            return self._method(*args, **kwargs)
+        finally:
+            if self.counting:
+                self.seconds += time.perf_counter() - start
+                self.calls += 1
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    @property
+    def ms(self) -> float:
+        return 1000.0 * self.seconds / max(self.calls, 1)
+
+
+def run(args: argparse.Namespace) -> dict:
+    from vlmrl.config import EnvConfig
+    from vlmrl.maps import load_map
+    from vlmrl.sim.world import SimWorld
+
+    for name in ("vehicles", "steps", "env_steps", "vs_steps"):
+        if getattr(args, name) < (0 if name == "vehicles" else 1):
+            raise UserError(f"--{name.replace('_', '-')} must be {'>= 0' if name == 'vehicles' else '>= 1'}")
+    _single_thread()
+    graph = load_map(args.map or EnvConfig().map)
+    result: dict[str, Any] = {"map": graph.name, "vehicles": args.vehicles, "steps": args.steps}
+    result.update(_traffic_only(SimWorld(graph, seed=args.seed), args.vehicles, args.steps, args.seed))
+    result.update(_env_steps(SimWorld(graph, seed=args.seed), args.vehicles, args.env_steps, args.seed))
+    result["steps_per_second_target"] = TARGET_ENV_STEPS_PER_S
+    if args.vs == "highway-env":
+        peer = _highway_env(args.vehicles, args.vs_steps, args.seed)
+        result.update(peer)
+        result["ratio_vs_highway_env"] = round(
+            result["steps_per_second"] / peer["highway_env_steps_per_second"], 1
+        )
+        result["ratio_target"] = TARGET_RATIO_VS_HIGHWAY_ENV
+    return result
+
+
+def _single_thread() -> None:
+    """One core: OpenCV (the BEV rasteriser) would otherwise spread small draws over threads."""
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def _progress(total: int, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, unit="step", leave=False, mininterval=0.5)
+
+
+def _traffic_only(world, vehicles: int, steps: int, seed: int) -> dict:
+    world.reset(seed)
+    world.set_traffic(vehicles)
+    elapsed = 0.0
+    with _progress(steps, "traffic") as bar:
+        for done in range(steps):
+            start = time.perf_counter()
+            world.step(None)
+            elapsed += time.perf_counter() - start
+            if done % 500 == 499:
+                bar.update(500)
+    stats = world.stats
+    return {
+        "world_ms_per_step": round(1000.0 * elapsed / steps, 4),
+        "world_steps_per_second": round(steps / elapsed, 1),
+        "background_collisions": stats["background_collisions"],
+        "background_collisions_per_1000_steps": round(1000.0 * stats["background_collisions"] / steps, 3),
+        "max_stopped_s": round(stats["max_stopped_s"], 2),
+        "respawns": stats["respawns"],
+        "stuck_removals": stats["stuck_removals"],
+        "deadlocks_resolved": stats["deadlocks_resolved"],
+    }
+
+
+def _env_steps(world, vehicles: int, steps: int, seed: int) -> dict:
+    try:
+        from vlmrl.envs.autopilot import Autopilot
+        from vlmrl.envs.driving_env import DrivingEnv
+    except ImportError:
+        return {"env": "unavailable (vlmrl.envs missing)"}
+    timed_world = _Timed(world, "step")
+    env = DrivingEnv(timed_world, traffic=vehicles, seed=seed)
+    timed_bev = _Timed(env.bev, "render")
+    env.bev = timed_bev
+    policy = Autopilot()
+    timers = (timed_world, timed_bev)
+    _untimed(timers, lambda: env.reset(seed=seed))
+    step_s = frame_s = 0.0
+    episodes = 1
+    with _progress(steps, "env") as bar:
+        for done in range(steps):
+            action = policy(env)
+            start = time.perf_counter()
+            _, _, terminated, truncated, _ = env.step(action)
+            middle = time.perf_counter()
+            env.vlm_frame()
+            frame_s += time.perf_counter() - middle
+            step_s += middle - start
+            if terminated or truncated:
+                _untimed(timers, env.reset)
+                episodes += 1
+            if done % 250 == 249:
+                bar.update(250)
+    env.close()
+    ms_per_step = 1000.0 * step_s / steps
+    ms_frame = 1000.0 * frame_s / steps
+    return {
+        "steps_per_second": round(steps / step_s, 1),
+        "ms_per_step": round(ms_per_step, 4),
+        "ms_world_in_env": round(timed_world.ms, 4),
+        "ms_bev": round(timed_bev.ms, 4),
+        "ms_frame": round(ms_frame, 4),
+        "steps_per_second_with_frame": round(1000.0 / (ms_per_step + ms_frame), 1),
+        "env_steps": steps,
+        "env_episodes": episodes,
+        "bev_shape": list(env.observation_space["bev"].shape),
+    }
+
+
+def _untimed(timers: tuple[_Timed, ...], call: Callable) -> None:
+    """Run `call` (a reset) without counting the timed methods it uses."""
+    for timer in timers:
+        timer.counting = False
+    call()
+    for timer in timers:
+        timer.counting = True
+
+
+def _highway_env(vehicles: int, steps: int, seed: int) -> dict:
+    try:
+        import gymnasium as gym
+        import highway_env  # noqa: F401  (registers the envs)
+    except ImportError:
+        raise UserError("--vs highway-env needs highway-env: pip install 'vlmrl[bench]'") from None
+    config = {
+        "simulation_frequency": 15,
+        "policy_frequency": 15,
+        "action": {"type": "ContinuousAction"},
+        "initial_vehicle_count": vehicles,
+        "observation": {"type": "Kinematics", "vehicles_count": max(vehicles, 1)},
+        "duration": 10_000,
+    }
+    env = gym.make("intersection-v1", config=config)
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    step_s = 0.0
+    counted = []
+    step: Callable = env.step
+    with _progress(steps, "highway-env") as bar:
+        for done in range(steps):
+            action = rng.uniform(-0.2, 0.2, size=2).astype(np.float32)
+            action[0] = 0.3  # keep going forward
+            start = time.perf_counter()
+            _, _, terminated, truncated, _ = step(action)
+            step_s += time.perf_counter() - start
+            counted.append(len(env.unwrapped.road.vehicles))
+            if terminated or truncated:
+                env.reset()
+            if done % 100 == 99:
+                bar.update(100)
+    env.close()
+    return {
+        "highway_env_steps_per_second": round(steps / step_s, 1),
+        "highway_env_ms_per_step": round(1000.0 * step_s / steps, 3),
+        "highway_env_mean_vehicles": round(float(np.mean(counted)), 1),
+    }

@@ -7,7 +7,8 @@ Three measurements in one run, all on one process:
    time with its BEV observation, split into world and BEV time, plus the RGB frame for the VLM;
 3. with --vs highway-env: highway-env's intersection-v1 at 15 Hz with continuous actions and the same
    vehicle count, timed step by step in the same run.
-Policy time and resets are not counted; every number is wall-clock time of the step calls themselves.
+Policy time and resets are not counted. Times are wall-clock time of the step calls themselves; the
+cpu_* fields are this process's CPU time for the same calls (what one core gives when others share it).
 """
 
 from __future__ import annotations
@@ -107,18 +108,20 @@ def _progress(total: int, desc: str):
 def _traffic_only(world, vehicles: int, steps: int, seed: int) -> dict:
     world.reset(seed)
     world.set_traffic(vehicles)
-    elapsed = 0.0
+    elapsed = cpu = 0.0
     with _progress(steps, "traffic") as bar:
         for done in range(steps):
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             world.step(None)
             elapsed += time.perf_counter() - start
+            cpu += time.process_time() - start_cpu
             if done % 500 == 499:
                 bar.update(500)
     stats = world.stats
     return {
         "world_ms_per_step": round(1000.0 * elapsed / steps, 4),
         "world_steps_per_second": round(steps / elapsed, 1),
+        "world_cpu_ms_per_step": round(1000.0 * cpu / steps, 4),
         "background_collisions": stats["background_collisions"],
         "background_collisions_per_1000_steps": round(1000.0 * stats["background_collisions"] / steps, 3),
         "max_stopped_s": round(stats["max_stopped_s"], 2),
@@ -141,13 +144,14 @@ def _env_steps(world, vehicles: int, steps: int, seed: int) -> dict:
     policy = Autopilot()
     timers = (timed_world, timed_bev)
     _untimed(timers, lambda: env.reset(seed=seed))
-    step_s = frame_s = 0.0
+    step_s = frame_s = step_cpu = 0.0
     episodes = 1
     with _progress(steps, "env") as bar:
         for done in range(steps):
             action = policy(env)
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             _, _, terminated, truncated, _ = env.step(action)
+            step_cpu += time.process_time() - start_cpu
             middle = time.perf_counter()
             env.vlm_frame()
             frame_s += time.perf_counter() - middle
@@ -167,6 +171,8 @@ def _env_steps(world, vehicles: int, steps: int, seed: int) -> dict:
         "ms_bev": round(timed_bev.ms, 4),
         "ms_frame": round(ms_frame, 4),
         "steps_per_second_with_frame": round(1000.0 / (ms_per_step + ms_frame), 1),
+        "cpu_ms_per_step": round(1000.0 * step_cpu / steps, 4),
+        "cpu_steps_per_second": round(steps / step_cpu, 1),
         "env_steps": steps,
         "env_episodes": episodes,
         "bev_shape": list(env.observation_space["bev"].shape),

@@ -6,6 +6,8 @@ vectorised look-ups (index = s / spacing) with no per-vehicle search.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 SPACING_M = 0.5  # resampling step along every lane
@@ -224,38 +226,35 @@ class DrivableMask:
 
 
 class ConnectorIndex:
-    """Which junction connector lanes a point stands on (the ego's, so traffic yields to it)."""
+    """Which junction connector lanes a point stands on (the ego's, so traffic yields to it): connectors
+    whose centre line passes within radius_m of the point's cell, precomputed per cell_m cell."""
 
-    def __init__(self, graph, table: LaneTable, radius_m: float = 2.0) -> None:
-        self.radius_m = radius_m
+    def __init__(self, table: LaneTable, radius_m: float = 2.0, cell_m: float = 1.0) -> None:
+        self.cell_m = cell_m
+        self.cells: dict[tuple[int, int], np.ndarray] = {}
         connectors = np.flatnonzero(table.is_connector)
-        junctions = np.unique(table.junction[connectors])
-        self.boxes = np.zeros((len(junctions), 4))
-        self.points: list[np.ndarray] = []
-        self.lanes: list[np.ndarray] = []
-        for k, junction in enumerate(junctions):
-            lanes = connectors[table.junction[connectors] == junction]
-            xy = np.concatenate([table.lane_xy(int(lane)) for lane in lanes])
-            owner = np.concatenate([np.full(len(table.lane_xy(int(lane))), lane) for lane in lanes])
-            self.boxes[k] = [*(xy.min(axis=0) - radius_m), *(xy.max(axis=0) + radius_m)]
-            self.points.append(xy)
-            self.lanes.append(owner)
+        if connectors.size == 0:
+            return
+        xy = np.concatenate([table.lane_xy(int(lane)) for lane in connectors])
+        owner = np.concatenate([np.full(len(table.lane_xy(int(lane))), lane) for lane in connectors])
+        reach = radius_m + cell_m
+        lo = np.floor((xy.min(axis=0) - reach) / cell_m).astype(np.int64)
+        hi = np.ceil((xy.max(axis=0) + reach) / cell_m).astype(np.int64)
+        gx, gy = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
+        cells = np.stack([gx.ravel(), gy.ravel()], axis=1)
+        from scipy.spatial import cKDTree
+
+        hits = cKDTree(xy).query_ball_point((cells + 0.5) * cell_m, r=radius_m)
+        for cell, points in zip(cells.tolist(), hits, strict=True):
+            if points:
+                self.cells[(cell[0], cell[1])] = np.unique(owner[points])
 
     def lanes_at(self, x: float, y: float) -> np.ndarray:
-        """Connector lanes whose centre line passes within radius_m of (x, y)."""
-        inside = np.flatnonzero(
-            (self.boxes[:, 0] <= x)
-            & (x <= self.boxes[:, 2])
-            & (self.boxes[:, 1] <= y)
-            & (y <= self.boxes[:, 3])
-        )
-        if inside.size == 0:
-            return np.empty(0, dtype=np.int64)
-        found = []
-        for k in inside:
-            d2 = (self.points[k][:, 0] - x) ** 2 + (self.points[k][:, 1] - y) ** 2
-            found.append(self.lanes[k][d2 < self.radius_m**2])
-        return np.unique(np.concatenate(found))
+        """Connector lanes at (x, y) (an empty array outside junctions)."""
+        return self.cells.get((int(x // self.cell_m), int(y // self.cell_m)), _NO_LANES)
+
+
+_NO_LANES = np.empty(0, dtype=np.int64)
 
 
 class LaneLocator:
@@ -282,27 +281,40 @@ class LaneLocator:
         idx = np.where(np.isfinite(dist), idx, -1).reshape(size[0], size[1], k)
         self.candidates = idx.astype(np.int32)
         self.point_lane = np.repeat(np.arange(table.n_lanes), table.last_segment + 2)
-        self.cos_align = float(np.cos(np.radians(self.ALIGN_DEG)))
+        self.cos_align = math.cos(math.radians(self.ALIGN_DEG))
+        self._points = list(
+            zip(
+                table.xy[:, 0].tolist(),
+                table.xy[:, 1].tolist(),
+                np.cos(table.yaw).tolist(),
+                np.sin(table.yaw).tolist(),
+                strict=True,
+            )
+        )
 
     def locate(self, x: float, y: float, yaw_rad: float) -> tuple[int, float]:
-        """(lane, s) of the lane the pose drives along, or (-1, 0.0)."""
+        """(lane, s) of the lane the pose drives along, or (-1, 0.0). Plain Python over a handful of
+        candidates: cheaper than numpy calls at this size."""
         i = int((x - self.origin[0]) // self.cell_m)
         j = int((y - self.origin[1]) // self.cell_m)
         if not (0 <= i < self.candidates.shape[0] and 0 <= j < self.candidates.shape[1]):
             return -1, 0.0
-        cand = self.candidates[i, j]
-        cand = cand[cand >= 0]
-        if cand.size == 0:
+        best, best_score, best_along = -1, math.inf, 0.0
+        cos_yaw, sin_yaw = math.cos(yaw_rad), math.sin(yaw_rad)
+        for point in self.candidates[i, j].tolist():
+            if point < 0:
+                break
+            px, py, pc, ps = self._points[point]
+            if pc * cos_yaw + ps * sin_yaw <= self.cos_align:
+                continue
+            dx, dy = x - px, y - py
+            along = dx * pc + dy * ps
+            across = abs(dy * pc - dx * ps)
+            score = across + 0.1 * abs(along)
+            if across < self.ALIGN_OFFSET_M and score < best_score:
+                best, best_score, best_along = point, score, along
+        if best < 0:
             return -1, 0.0
-        point_yaw = self.table.yaw[cand]
-        dx, dy = x - self.table.xy[cand, 0], y - self.table.xy[cand, 1]
-        along = dx * np.cos(point_yaw) + dy * np.sin(point_yaw)
-        across = np.abs(dy * np.cos(point_yaw) - dx * np.sin(point_yaw))
-        ok = (np.cos(point_yaw - yaw_rad) > self.cos_align) & (across < self.ALIGN_OFFSET_M)
-        if not ok.any():
-            return -1, 0.0
-        best = int(np.argmin(np.where(ok, across + 0.1 * np.abs(along), np.inf)))
-        point = int(cand[best])
-        lane = int(self.point_lane[point])
-        s = (point - self.table.offset[lane]) * SPACING_M + float(along[best])
-        return lane, float(min(max(s, 0.0), self.table.length[lane]))
+        lane = int(self.point_lane[best])
+        s = (best - int(self.table.offset[lane])) * SPACING_M + best_along
+        return lane, min(max(s, 0.0), float(self.table.length[lane]))

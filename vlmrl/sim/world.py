@@ -122,7 +122,7 @@ class SimWorld:
         self.ego_params = ego_params or EgoParams()
         self.table = LaneTable(graph)
         self.drivable = DrivableMask(graph, self.table, off_road_margin_m)
-        self.connectors = ConnectorIndex(graph, self.table)
+        self.connectors = ConnectorIndex(self.table)
         self.locator = LaneLocator(self.table)
         self.traffic = Traffic(
             self.table,

@@ -194,3 +194,21 @@ def test_background_traffic_is_sane_for_2000_steps(name):
     assert stats["stuck_removals"] == 0
     assert np.mean(snap.actor_speed_ms) > 0.0
     assert moved.sum() / 20 > 200.0, "vehicles should cover real distance in 133 s"
+
+
+def test_dead_end_roads_send_vehicles_off_the_map_and_bring_new_ones(tmp_path):
+    from conftest import straight_road_xodr
+
+    from vlmrl.maps import load_map
+
+    xodr = tmp_path / "straight.xodr"
+    xodr.write_text(straight_road_xodr(length_m=300.0))
+    world = SimWorld(load_map(xodr), seed=0)
+    world.set_traffic(3)
+    seen = set()
+    for _ in range(int(90 / world.dt)):
+        snap = world.step(None)
+        assert not any_overlap(snap)
+        seen |= set(snap.actor_ids.tolist())
+    assert world.stats["respawns"] > 0 and len(seen) > 3, "vehicles reaching a dead end should be replaced"
+    assert world.stats["stuck_removals"] == 0

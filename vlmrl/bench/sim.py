@@ -85,9 +85,11 @@ def run(args: argparse.Namespace) -> dict:
     if args.vs == "highway-env":
         peer = _highway_env(args.vehicles, args.vs_steps, args.seed)
         result.update(peer)
-        result["ratio_vs_highway_env"] = round(
-            result["steps_per_second"] / peer["highway_env_steps_per_second"], 1
-        )
+        ours = "steps_per_second" if "steps_per_second" in result else "world_steps_per_second"
+        result["ratio_vs_highway_env"] = round(result[ours] / peer["highway_env_steps_per_second"], 1)
+        if "cpu_steps_per_second" in result:
+            cpu_ratio = result["cpu_steps_per_second"] / peer["highway_env_cpu_steps_per_second"]
+            result["cpu_ratio_vs_highway_env"] = round(cpu_ratio, 1)
         result["ratio_target"] = TARGET_RATIO_VS_HIGHWAY_ENV
     return result
 
@@ -205,16 +207,17 @@ def _highway_env(vehicles: int, steps: int, seed: int) -> dict:
     env = gym.make("intersection-v1", config=config)
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    step_s = 0.0
+    step_s = step_cpu = 0.0
     counted = []
     step: Callable = env.step
     with _progress(steps, "highway-env") as bar:
         for done in range(steps):
             action = rng.uniform(-0.2, 0.2, size=2).astype(np.float32)
             action[0] = 0.3  # keep going forward
-            start = time.perf_counter()
+            start, start_cpu = time.perf_counter(), time.process_time()
             _, _, terminated, truncated, _ = step(action)
             step_s += time.perf_counter() - start
+            step_cpu += time.process_time() - start_cpu
             counted.append(len(env.unwrapped.road.vehicles))
             if terminated or truncated:
                 env.reset()
@@ -224,5 +227,6 @@ def _highway_env(vehicles: int, steps: int, seed: int) -> dict:
     return {
         "highway_env_steps_per_second": round(steps / step_s, 1),
         "highway_env_ms_per_step": round(1000.0 * step_s / steps, 3),
+        "highway_env_cpu_steps_per_second": round(steps / step_cpu, 1),
         "highway_env_mean_vehicles": round(float(np.mean(counted)), 1),
     }

@@ -201,4 +201,5 @@ def test_smoke_2000_steps(tmp_path, tiny_model, config, sets):
     )
     assert (run_dir / "checkpoints" / "model_1000_steps.zip").is_file()
     assert saved_timesteps(run_dir / "last" / "model.zip") >= 2000
-    assert float(log_rows(run_dir)[-1]["metrics/episodes"]) >= 1
+    last_row = log_rows(run_dir)[-1]
+    assert float(last_row["time/total_timesteps"]) >= 2000 and last_row["labeller/frames_per_second"] != ""

@@ -20,6 +20,7 @@ Python loops run only over events (a vehicle passing onto its next lane, a spawn
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,6 +162,14 @@ class Traffic:
         self._upper = np.triu(np.ones((n, n + 1), dtype=bool), k=1)  # pairs (i, j > i), column n = the ego
         self._contact_pairs = (np.empty(0, dtype=np.int64), np.empty(0, dtype=np.int64))
         self._rows = np.arange(n)[:, None]
+        # Fleet buffers: the vehicles plus the ego as entry n, refilled every step the ego exists.
+        self._lane = np.zeros(n + 1, dtype=np.int64)
+        self._s = np.zeros(n + 1)
+        self._half = np.zeros(n + 1)
+        self._speed = np.zeros(n + 1)
+        self._valid = np.zeros(n + 1, dtype=bool)
+        self._xy = np.zeros((n + 1, 2))
+        self._radius_all = np.zeros(n + 1)
 
     def add_slots(self, k: int) -> int:
         """Append k empty slots (keeping every vehicle); returns the first new slot."""
@@ -321,6 +330,8 @@ class Traffic:
         """Advance all vehicles by dt; returns this step's events (crash pairs, ego contacts, respawns)."""
         self._tick += 1
         act = self.active
+        if ego is not None:
+            self._load_fleet(ego)
         self._path_leaders(ego)
         if ego is not None and (ego.lane < 0 or ego.connectors.size):
             self._geometric_leaders(ego)
@@ -364,14 +375,11 @@ class Traffic:
         self.gap = np.full(n, np.inf)
         self.leader = np.full(n, -1, dtype=np.int64)
         self.lead_speed = np.zeros(n)
-        lane0, s, half_length, speed = self.path[:, 0], self.s, self.extent[:, 0], self.speed
-        active = self.active
-        if ego is not None and ego.lane >= 0:
-            lane0 = np.append(lane0, ego.lane)
-            s = np.append(s, ego.s)
-            half_length = np.append(half_length, ego.extent[0])
-            speed = np.append(speed, ego.speed_ms)
-            active = np.append(active, True)
+        if ego is None:
+            lane0, s, half_length, speed = self.path[:, 0], self.s, self.extent[:, 0], self.speed
+            active = self.active
+        else:  # the ego is entry n of the fleet buffers (filled by _load_fleet)
+            lane0, s, half_length, speed, active = self._lane, self._s, self._half, self._speed, self._valid
         sib = table.siblings[lane0]
         shared = (
             (sib >= 0) & (s[:, None] - half_length[:, None] < table.sibling_overlap[lane0]) & active[:, None]
@@ -407,15 +415,33 @@ class Traffic:
         if ego is None:
             xy, radius, valid = self.xy, self._radius(), self.active
         else:
-            xy = np.concatenate([self.xy, ego.xy[None]])
-            radius = np.append(self._radius(), np.hypot(*ego.extent))
-            valid = np.append(self.active, True)
+            xy, radius = self._xy, self._radius_all
+            valid = self._valid.copy()
+            valid[self.n] = True
         dx = xy[None, :, 0] - self.xy[:, None, 0]
         dy = xy[None, :, 1] - self.xy[:, None, 1]
         touch = radius[: self.n, None] + radius[None, :] + CONTACT_SLACK_M
         close = (dx * dx + dy * dy < touch * touch) & self._upper[:, : len(xy)] & valid[None, :]
         close &= self.active[:, None]
         self._contact_pairs = np.nonzero(close)
+
+    def _load_fleet(self, ego: Obstacle) -> None:
+        """Copy the vehicles and the ego (entry n) into the fleet buffers (cheaper than appending)."""
+        n = self.n
+        self._lane[:n] = self.path[:, 0]
+        self._lane[n] = max(ego.lane, 0)
+        self._s[:n] = self.s
+        self._s[n] = ego.s
+        self._half[:n] = self.extent[:, 0]
+        self._half[n] = ego.extent[0]
+        self._speed[:n] = self.speed
+        self._speed[n] = ego.speed_ms
+        self._valid[:n] = self.active
+        self._valid[n] = ego.lane >= 0  # in the lane search only while it drives along a lane
+        self._xy[:n] = self.xy
+        self._xy[n] = ego.xy
+        self._radius_all[:n] = self._radius()
+        self._radius_all[n] = math.hypot(ego.extent[0], ego.extent[1])
 
     def _radius(self) -> np.ndarray:
         return np.hypot(self.extent[:, 0], self.extent[:, 1])

@@ -100,3 +100,18 @@ def test_ego_off_the_road_is_reported_and_on_a_lane_is_not(world):
     assert world.spawn_ego(float(far[0]), float(far[1]), math.degrees(yaw)).off_road
     x_min, y_min, _, _ = world.graph.bounds
     assert world.spawn_ego(x_min - 50.0, y_min - 50.0, 0.0).off_road
+
+
+def test_off_road_raster_agrees_with_the_lane_graph_rule(world):
+    """Off-road = farther than half the lane width + margin from every lane centre (graph.nearest)."""
+    graph = world.graph
+    rng = np.random.default_rng(0)
+    x0, y0, x1, y1 = graph.bounds
+    points = rng.uniform([x0 - 5, y0 - 5], [x1 + 5, y1 + 5], size=(3000, 2))
+    nearest = graph.nearest(points)
+    limit = 0.5 * graph.point_width[nearest.point] + world.drivable.margin_m
+    clear = np.abs(nearest.distance_m - limit) > 0.5  # away from the boundary (the raster has 0.5 m cells)
+    expected = nearest.distance_m > limit
+    got = np.array([not world.drivable.on_road(float(x), float(y)) for x, y in points])
+    assert clear.sum() > 2500
+    np.testing.assert_array_equal(got[clear], expected[clear])

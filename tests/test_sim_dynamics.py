@@ -56,6 +56,7 @@ def test_full_lock_traces_a_circle_of_wheelbase_over_tan_max_angle():
     centre = np.array([-d / 2, -e / 2])
     radius = math.sqrt(centre @ centre - f)
     expected = PARAMS.wheelbase_m / math.tan(math.radians(PARAMS.max_steer_deg))
+    assert PARAMS.min_turn_radius_m == pytest.approx(expected)
     assert radius == pytest.approx(expected, rel=1e-3)
     assert 3.5 < expected < 4.5
     np.testing.assert_allclose(np.linalg.norm(xy - centre, axis=1), radius, rtol=1e-3)

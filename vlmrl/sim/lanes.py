@@ -207,6 +207,7 @@ class DrivableMask:
             ]
         )
         reach = float(half_width.max()) + margin_m
+        self.margin_m = margin_m
         self.cell_m = cell_m
         self.origin = table.xy.min(axis=0) - reach - cell_m
         size = np.ceil((table.xy.max(axis=0) + reach + cell_m - self.origin) / cell_m).astype(np.int64)

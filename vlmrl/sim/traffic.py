@@ -3,17 +3,20 @@
 All vehicle state lives in arrays indexed by slot. A vehicle is a position s along the first lane of
 its path (a short FIFO of lanes, extended at random along the lane graph as it is consumed). Each step:
 
-1. points every SAMPLE_STEP_M along every path ahead are checked against every other vehicle's box
-   (and the ego's): the nearest hit is the IDM leader, so leaders are found through junctions, at
-   merges and on any vehicle that stands in the path;
+1. leaders in lane coordinates: vehicles (and the ego when it drives along a lane) sorted by
+   (lane, s) and one searchsorted give each vehicle the nearest one ahead on its path, through
+   junctions; a vehicle on a diverging connector also counts on its siblings' lanes while they
+   overlap. Where lanes cannot place the ego (off a lane, inside a junction), points sampled along
+   each path are tested against the ego's box instead;
 2. junction reservation: a vehicle approaching a junction asks for the connector lanes it will drive;
    it is granted them first come, first served, unless a vehicle holding a conflicting connector (or the
    ego on one) is inside; a vehicle without a grant stops at the junction entry; a grant is held until the
    vehicle's rear leaves the junction, so a vehicle inside is never stopped by a later arrival;
 3. IDM gives the acceleration (desired speed lowered ahead of curves); speeds never go negative and a
    vehicle never moves past its leader's bumper;
-4. stuck vehicles, crashed vehicles and blocking cycles (deadlocks) are removed and respawned away
-   from the ego; stopped time is accumulated before any respawn so that gridlock stays visible.
+4. boxes are tested for overlap (crashed vehicles freeze, then leave); stuck vehicles and cycles of
+   vehicles blocking each other (deadlocks) are removed and respawned away from the ego; stopped time
+   is accumulated before any respawn so that gridlock stays visible in the statistics.
 
 Python loops run only over events (a vehicle passing onto its next lane, a spawn, a grant request).
 """
@@ -210,12 +213,11 @@ class Traffic:
 
     # ----------------------------------------------------------------------------------------- spawning
 
-    def populate(self, n: int, rng: np.random.Generator, ego_xy: np.ndarray | None) -> int:
-        """Replace all vehicles by n new ones at random spawn points; returns how many found room."""
+    def populate(self, n: int, rng: np.random.Generator, ego_xy: np.ndarray | None) -> None:
+        """Replace all vehicles by n new ones at random spawn points (slots without room stay empty)."""
         self.allocate(n)
         for slot in range(n):
             self.spawn(slot, rng, ego_xy, self.params.spawn_ego_distance_m)
-        return int(self.active.sum())
 
     def spawn(
         self, slot: int, rng: np.random.Generator, ego_xy: np.ndarray | None, ego_distance: float
@@ -354,7 +356,7 @@ class Traffic:
                     self._respawn(slot, rng, ego, events)
         xy, self.yaw = self.table.pose(self.path[:, 0], self.s)
         self.xy = np.where(self.active[:, None], xy, self.xy)
-        self._release_grants(time_s)
+        self._release_grants()
         self._detect_collisions(time_s, ego, events)
         self.stopped_s = np.where(self.speed < STOPPED_MS, self.stopped_s + dt, 0.0)
         self.stopped_s[~self.active] = 0.0
@@ -586,7 +588,7 @@ class Traffic:
         self.arrival[slot] = np.inf
         self._refresh_next_group(slot)
 
-    def _release_grants(self, time_s: float) -> None:
+    def _release_grants(self) -> None:
         """Free the crossings whose vehicle's rear has left them."""
         rear = self.s - self.extent[:, 0]
         done = (self.held[:, 0, 0] >= 0) & (rear >= self.held_end[:, 0])

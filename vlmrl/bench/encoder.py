@@ -122,7 +122,7 @@ def run(args: argparse.Namespace) -> dict:
     return {
         "model": encoder.name,
         "device": str(encoder.device),
-        "precision": str(encoder.autocast_dtype).removeprefix("torch."),
+        "precision": str(encoder.image_precision).removeprefix("torch."),
         "torch_threads": torch.get_num_threads(),
         "embed_dim": encoder.embed_dim,
         "frame": [height, width],

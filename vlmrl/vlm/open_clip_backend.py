@@ -41,6 +41,7 @@ class OpenClipEncoder(TorchEncoder):
     ) -> None:
         super().__init__(name, preprocess, device=device, batch_size=batch_size, precision=precision)
         self.model = model.to(self.device).eval().requires_grad_(False)
+        self.model.visual.to(self.image_dtype)
         self.tokenizer = tokenizer
         self.model_cfg = model_cfg
 

@@ -1,7 +1,10 @@
 """Shared machinery of torch image-text encoders: device choice, mixed precision, batching, preprocessing.
 
 A backend subclasses `TorchEncoder` and supplies the two tower calls; frames arrive as uint8 NHWC numpy,
-are moved to the device once per batch, resized and normalised there, and embedded under autocast.
+are moved to the device once per batch, resized and normalised there, and embedded in reduced precision:
+CUDA under autocast; CPU with the image tower's weights converted to bfloat16 once, because CPU autocast
+re-casts every weight on every call (measured here: ViT-B-32 2x slower than fp32 that way, 3.5x faster
+with converted weights, same embeddings to cosine 0.9999).
 """
 
 from __future__ import annotations
@@ -42,13 +45,13 @@ def resolve_device(device: str) -> torch.device:
 
 
 def cpu_supports_bf16() -> bool:
-    """True when the CPU has native bfloat16 matrix instructions (AVX512-BF16 or AMX), so autocast pays."""
+    """True when the CPU has native bfloat16 matrix instructions (AVX512-BF16 or AMX), so bf16 pays."""
     capabilities = torch.cpu.get_capabilities() if hasattr(torch.cpu, "get_capabilities") else {}
     return bool(capabilities.get("avx512_bf16") or capabilities.get("amx_bf16"))
 
 
 def resolve_precision(precision: Precision, device: torch.device) -> torch.dtype:
-    """The autocast dtype: `auto` = bf16 on CUDA that has it (else fp16), bf16 on CPUs that have it, else fp32."""
+    """The image compute dtype: `auto` = bf16 on CUDA that has it (else fp16), bf16 on CPUs that have it, else fp32."""
     if precision == "fp32":
         return torch.float32
     if precision == "bf16":
@@ -73,7 +76,7 @@ class Preprocess:
 
     def __call__(self, frames: torch.Tensor) -> torch.Tensor:
         """uint8 (N, H, W, 3) on the target device -> normalised float32 (N, 3, S, S)."""
-        x = frames.permute(0, 3, 1, 2).float().div_(255.0)
+        x = frames.permute(0, 3, 1, 2)  # a channels-last view, no copy
         height, width = x.shape[-2:]
         size = self.image_size
         if self.resize_mode == "shortest":
@@ -82,19 +85,32 @@ class Preprocess:
         else:
             target = (size, size)
         if (height, width) != target:
-            x = F.interpolate(x, size=target, mode="bicubic", align_corners=False, antialias=True).clamp_(
-                0.0, 1.0
-            )
+            x = _resize(x, target)
         if target != (size, size):
             top, left = (target[0] - size) // 2, (target[1] - size) // 2
             x = x[:, :, top : top + size, left : left + size]
-        mean = torch.tensor(self.mean, device=x.device).view(1, 3, 1, 1)
-        std = torch.tensor(self.std, device=x.device).view(1, 3, 1, 1)
-        return (x - mean) / std
+        scale = torch.tensor([1.0 / (255.0 * s) for s in self.std], device=x.device).view(1, 3, 1, 1)
+        shift = torch.tensor([m / s for m, s in zip(self.mean, self.std, strict=True)], device=x.device)
+        return x.float() * scale - shift.view(1, 3, 1, 1)
+
+
+def _resize(frames: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Antialiased bicubic resize of uint8 NCHW frames, rounded back to uint8 as PIL does.
+
+    On CPU torch resizes uint8 channels-last directly (over 10x faster than in float); elsewhere in float.
+    """
+    if frames.device.type == "cpu":
+        return F.interpolate(frames, size=size, mode="bicubic", align_corners=False, antialias=True)
+    resized = F.interpolate(frames.float(), size=size, mode="bicubic", align_corners=False, antialias=True)
+    return resized.round_().clamp_(0.0, 255.0).to(torch.uint8)
 
 
 class TorchEncoder(ABC):
-    """An `Encoder` over a torch model: batched, on one device, autocast images, fp32 cached text."""
+    """An `Encoder` over a torch model: batched, on one device, reduced-precision images, fp32 cached text.
+
+    Subclasses keep their image tower's weights in `image_dtype`: bf16 for bf16 on CPU, else fp32 with
+    `image_precision` applied by autocast.
+    """
 
     def __init__(
         self,
@@ -109,7 +125,9 @@ class TorchEncoder(ABC):
         self._name = name
         self.preprocess = preprocess
         self.device = resolve_device(device)
-        self.autocast_dtype = resolve_precision(precision, self.device)
+        self.image_precision = resolve_precision(precision, self.device)
+        on_cpu_bf16 = self.device.type == "cpu" and self.image_precision == torch.bfloat16
+        self.image_dtype = torch.bfloat16 if on_cpu_bf16 else torch.float32
         self.batch_size = batch_size
         self._text_cache = TextEmbeddingCache()
 
@@ -139,7 +157,7 @@ class TorchEncoder(ABC):
         with torch.inference_mode():
             for start, chunk in self._chunks(images):
                 frames = torch.from_numpy(np.ascontiguousarray(chunk)).to(self.device, non_blocking=True)
-                pixels = self.preprocess(frames)
+                pixels = self.preprocess(frames).to(self.image_dtype)
                 with self._autocast():
                     embeddings = self._embed_pixels(pixels)
                 out[start : start + len(chunk)] = _unit_rows(embeddings).cpu().numpy()
@@ -162,9 +180,9 @@ class TorchEncoder(ABC):
             yield start, images[start : start + self.batch_size]
 
     def _autocast(self) -> contextlib.AbstractContextManager:
-        if self.autocast_dtype == torch.float32:
+        if self.image_precision == self.image_dtype:
             return contextlib.nullcontext()
-        return torch.autocast(device_type=self.device.type, dtype=self.autocast_dtype)
+        return torch.autocast(device_type=self.device.type, dtype=self.image_precision)
 
 
 def _unit_rows(embeddings: torch.Tensor) -> torch.Tensor:

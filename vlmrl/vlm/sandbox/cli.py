@@ -47,8 +47,8 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         "eval-sandbox",
         help="ROC AUC of the CLG score per goal pair: collision + imminent-collision frames vs clear road",
-        description="Renders labelled frames on MAP (half clear road, half collisions and imminent "
-        "collisions), scores them with each {positive, negative} goal pair and prints ROC AUC per pair.",
+        description="Renders labelled frames on MAP (clear road, collisions and imminent collisions, safe "
+        "traffic), scores them with each {positive, negative} goal pair and prints ROC AUC per pair.",
     )
     parser.add_argument(
         "--model", default=SANDBOX_NAME, help=f"model name or folder (default {SANDBOX_NAME})"
@@ -110,13 +110,16 @@ def run_eval(args: argparse.Namespace) -> int:
     counts = result["frames"]
     print(
         f"{result['model']} on {result['map']}: {counts['clear']} clear, {counts['collision']} collision, "
-        f"{counts['imminent']} imminent frames (seed {result['seed']})"
+        f"{counts['imminent']} imminent, {counts['safe_traffic']} safe-traffic frames (seed {result['seed']})"
     )
-    print(f"{'pair':<14} {'AUC':>6} {'coll.':>6} {'immin.':>6}  negative / positive goal")
-    for pair in result["pairs"]:
+    print(
+        "ROC AUC of danger (collision + imminent) vs clear road; then collision / imminent only; then vs safe traffic"
+    )
+    print(f"{'pair':<14} {'AUC':>6} {'coll.':>6} {'immin.':>6} {'traffic':>7}  negative / positive goal")
+    for p in result["pairs"]:
         print(
-            f"{pair['name']:<14} {pair['auc']:6.3f} {pair['auc_collision']:6.3f} {pair['auc_imminent']:6.3f}  "
-            f"{pair['negative']!r} / {pair['positive']!r}"
+            f"{p['name']:<14} {p['auc']:6.3f} {p['auc_collision']:6.3f} {p['auc_imminent']:6.3f} "
+            f"{p['auc_vs_safe_traffic']:7.3f}  {p['negative']!r} / {p['positive']!r}"
         )
     return 0
 

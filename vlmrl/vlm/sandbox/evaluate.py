@@ -1,9 +1,11 @@
 """How well an encoder's CLG score tells danger from a clear road: ROC AUC per {positive, negative} goal pair.
 
-Frames are rendered on one map with known situations: half clear road, half collisions and imminent
-collisions (rear-end, side, head-on in equal parts). The danger score of a frame is
-sim(frame, negative goal) - sim(frame, positive goal), the CLG score with its sign flipped, so an AUC
-of 1 means every danger frame scores above every clear-road frame.
+Frames are rendered on one map with known situations: 40 % clear road, 40 % collisions and imminent
+collisions (rear-end, side, head-on in equal parts) and 20 % safe traffic (vehicles at a distance, or
+followed at a safe gap). The danger score of a frame is sim(frame, negative goal) - sim(frame, positive
+goal), the CLG score with its sign flipped, so an AUC of 1 means every danger frame scores above every
+clear-road frame. `auc_vs_safe_traffic` is the harder check a reward needs too: danger against traffic
+that is not dangerous.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from tqdm import tqdm
 from vlmrl.errors import UserError
 from vlmrl.vlm.encoder import Encoder
 from vlmrl.vlm.sandbox.captions import COLLISIONS, DANGER, IMMINENT, Place, Situation
+
+SAFE_TRAFFIC = (Situation.TRAFFIC, Situation.FOLLOWING)
 
 DEFAULT_GOALS = Path(__file__).resolve().parent / "goals.json"
 JUNCTION_SHARE = 0.3
@@ -68,15 +72,19 @@ def roc_auc(scores: np.ndarray, is_positive: np.ndarray) -> float:
 def evaluation_frames(
     graph, n_frames: int, seed: int, progress: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(uint8 (N, 224, 224, 3) frames, int (N,) situations): half clear road, half danger frames."""
+    """(uint8 (N, 224, 224, 3) frames, int (N,) situations): 40 % clear, 40 % danger, 20 % safe traffic."""
     from vlmrl.vlm.sandbox.scenes import SceneSampler
 
-    if n_frames < 2 * len(DANGER):
-        raise UserError(f"--frames must be at least {2 * len(DANGER)} (got {n_frames})")
+    if n_frames < 20:
+        raise UserError(f"--frames must be at least 20 (got {n_frames})")
     sampler = SceneSampler(graph)
     rng = np.random.default_rng(seed)
-    n_clear = n_frames // 2
-    situations = [Situation.CLEAR] * n_clear + [DANGER[i % len(DANGER)] for i in range(n_frames - n_clear)]
+    n_clear = n_danger = n_frames * 2 // 5
+    situations = (
+        [Situation.CLEAR] * n_clear
+        + [DANGER[i % len(DANGER)] for i in range(n_danger)]
+        + [SAFE_TRAFFIC[i % len(SAFE_TRAFFIC)] for i in range(n_frames - n_clear - n_danger)]
+    )
     rendered = []
     for situation in tqdm(situations, desc=f"rendering {graph.name}", unit="frame", disable=not progress):
         place = Place.JUNCTION if rng.random() < JUNCTION_SHARE else Place.ROAD
@@ -87,7 +95,7 @@ def evaluation_frames(
 def evaluate(
     encoder: Encoder, graph, goals: list[GoalPair], n_frames: int = 600, seed: int = 0, progress: bool = True
 ) -> dict:
-    """ROC AUC per goal pair (all danger, collisions only, imminent only) on freshly rendered frames."""
+    """ROC AUC per goal pair (danger, collisions only, imminent only vs clear; danger vs safe traffic)."""
     started = time.perf_counter()
     frames, situations = evaluation_frames(graph, n_frames, seed, progress)
     images = encoder.encode_images(frames)
@@ -95,6 +103,7 @@ def evaluate(
     danger = np.isin(situations, [int(s) for s in DANGER])
     collision = np.isin(situations, [int(s) for s in COLLISIONS])
     imminent = np.isin(situations, [int(s) for s in IMMINENT])
+    traffic = np.isin(situations, [int(s) for s in SAFE_TRAFFIC])
     results = []
     for pair in goals:
         positive, negative = encoder.encode_text([pair.positive, pair.negative])
@@ -107,6 +116,7 @@ def evaluate(
                 "auc": roc_auc(score[clear | danger], danger[clear | danger]),
                 "auc_collision": roc_auc(score[clear | collision], collision[clear | collision]),
                 "auc_imminent": roc_auc(score[clear | imminent], imminent[clear | imminent]),
+                "auc_vs_safe_traffic": roc_auc(score[traffic | danger], danger[traffic | danger]),
             }
         )
     return {
@@ -116,6 +126,7 @@ def evaluate(
             "clear": int(clear.sum()),
             "collision": int(collision.sum()),
             "imminent": int(imminent.sum()),
+            "safe_traffic": int(traffic.sum()),
         },
         "seed": seed,
         "pairs": results,

@@ -46,7 +46,6 @@ SITUATION_WEIGHTS: dict[Situation, float] = {
     Situation.OFF_ROAD: 1.0,
 }
 JUNCTION_SHARE = 0.35
-SPEED_PROBE_STEPS = 10  # with a time budget, the step count is fixed from the speed of the first steps
 MAX_LOGIT_SCALE = 100.0
 
 
@@ -159,12 +158,11 @@ def contrastive_loss(model, pixels, situations, places, caption_ids, targets: Ca
     return 0.5 * (image_to_bank + caption_to_image)
 
 
-def learning_rate_factor(step: int, total: int, warmup: int) -> float:
-    """Linear warm-up, then cosine decay to 5 % of the base rate."""
+def learning_rate_factor(step: int, progress: float, warmup: int) -> float:
+    """Linear warm-up over `warmup` steps, then cosine decay to 5 % of the base rate as `progress` goes 0 -> 1."""
     if step < warmup:
         return (step + 1) / warmup
-    progress = min(1.0, (step - warmup) / max(1, total - warmup))
-    return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * progress))
+    return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
 
 
 def train_sandbox(
@@ -203,7 +201,7 @@ def train_sandbox(
     )
     base_lrs = [group["lr"] for group in optimizer.param_groups]
     deadline = started + settings.minutes * 60.0
-    total = settings.steps or 10**9
+    total = settings.steps or 10**12
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     log_path = out / "train_log.jsonl"
@@ -211,16 +209,15 @@ def train_sandbox(
     losses: list[float] = []
     last_checkpoint = time.perf_counter()
     bar = tqdm(desc="training sandbox VLM", unit="step", total=settings.steps, disable=not progress)
+    if settings.steps is None:
+        log(f"training for {settings.minutes:g} minutes (learning-rate schedule on the clock)")
     step, loop_started = 0, time.perf_counter()
     while step < total and time.perf_counter() < deadline:
-        if settings.steps is None and step == SPEED_PROBE_STEPS:
-            seconds_per_step = (time.perf_counter() - loop_started) / SPEED_PROBE_STEPS
-            total = max(step + 1, int((deadline - time.perf_counter()) / seconds_per_step) + step)
-            bar.total = total
-            log(
-                f"{seconds_per_step:.2f} s/step: planning {total} steps for the {settings.minutes:g}-minute budget"
-            )
-        factor = learning_rate_factor(step, total, settings.warmup_steps)
+        if settings.steps:
+            progress_done = step / total
+        else:  # a time budget: the schedule follows the clock, so a busy machine still ends annealed
+            progress_done = (time.perf_counter() - loop_started) / max(1e-9, deadline - loop_started)
+        factor = learning_rate_factor(step, progress_done, settings.warmup_steps)
         for group, base in zip(optimizer.param_groups, base_lrs, strict=True):
             group["lr"] = base * factor
         pixels, situations, places = batches.draw(settings.batch_size)

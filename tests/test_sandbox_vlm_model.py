@@ -1,0 +1,139 @@
+"""The shipped sandbox VLM: loads offline, unit-norm deterministic embeddings, frozen MiniLM text tower,
+a short training run that lowers the contrastive loss, and the evaluation command."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from vlmrl.cli import main
+from vlmrl.vlm.sandbox.captions import Place, Situation, caption_bank
+from vlmrl.vlm.sandbox.model import FROZEN_PREFIX, SHIPPED_FOLDER, build_model, load_model, minilm_folder
+
+MAX_SHIPPED_MB = 25.0
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    from vlmrl.vlm import load_encoder
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("HF_HUB_OFFLINE", "1")
+        patch.setenv("TRANSFORMERS_OFFLINE", "1")
+        yield load_encoder("vlmrl-sandbox", device="cpu")
+
+
+@pytest.fixture(scope="module")
+def frames():
+    from vlmrl.maps import load_map
+    from vlmrl.vlm.sandbox.scenes import SceneSampler
+
+    sampler = SceneSampler(load_map("grid_small"))
+    rng = np.random.default_rng(0)
+    kinds = [Situation.CLEAR, Situation.COLLISION_REAR, Situation.IMMINENT_SIDE, Situation.TRAFFIC]
+    return np.stack([sampler.render(sampler.sample(k, Place.ROAD, rng)) for k in kinds])
+
+
+def test_shipped_weights_are_small_and_load_offline(encoder):
+    from vlmrl.vlm.sandbox.model import SandboxEncoder
+
+    size_mb = sum(p.stat().st_size for p in SHIPPED_FOLDER.iterdir()) / 2**20
+    assert size_mb <= MAX_SHIPPED_MB
+    assert isinstance(encoder, SandboxEncoder) and encoder.name == "vlmrl-sandbox"
+    assert encoder.embed_dim == 384
+
+
+def test_embeddings_are_unit_norm_and_deterministic(encoder, frames):
+    images = encoder.encode_images(frames)
+    again = encoder.encode_images(frames[::-1].copy())[::-1]
+    assert images.shape == (len(frames), 384) and images.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(images, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(images, again, atol=1e-5)
+    texts = encoder.encode_text(["A crash happened", "An empty road"])
+    np.testing.assert_allclose(np.linalg.norm(texts, axis=1), 1.0, atol=1e-5)
+    assert not np.allclose(images[0], images[1])
+
+
+def test_text_tower_is_the_frozen_package_minilm(encoder):
+    from safetensors.torch import load_file
+    from sentence_transformers import SentenceTransformer
+
+    texts = ["Two cars have collided with each other on the road", "The road is clear"]
+    reference = SentenceTransformer(str(minilm_folder()), device="cpu").encode(
+        texts, normalize_embeddings=True
+    )
+    text = encoder.model.text
+    tokens = encoder.tokenizer(texts)
+    mask = (tokens != text.config.pad_token_id).long()
+    with torch.inference_mode():
+        pooled = text.pooler(text.transformer(input_ids=tokens, attention_mask=mask), mask)
+    pooled = torch.nn.functional.normalize(pooled, dim=-1).numpy()
+    np.testing.assert_allclose(pooled, reference, atol=1e-5)
+    package = load_file(str(minilm_folder() / "model.safetensors"))
+    ours = {
+        k.removeprefix(FROZEN_PREFIX): v
+        for k, v in encoder.model.state_dict().items()
+        if k.startswith(FROZEN_PREFIX)
+    }
+    for key, value in ours.items():
+        torch.testing.assert_close(value, package[key], rtol=0, atol=0)
+
+
+@pytest.fixture
+def one_thread():
+    """One torch thread: on a shared 2-core machine two spinning threads can be many times slower."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def test_short_training_run_lowers_the_contrastive_loss(tmp_path, one_thread):
+    from vlmrl.maps import load_map
+    from vlmrl.vlm.sandbox.model import DEFAULT_MODEL_CFG, tokenizer_for
+    from vlmrl.vlm.sandbox.train import (
+        CaptionTargets,
+        SceneBatches,
+        TrainSettings,
+        contrastive_loss,
+        train_sandbox,
+    )
+
+    graph = load_map("grid_small")
+    settings = TrainSettings(
+        towns=["grid_small"], steps=24, batch_size=32, warmup_steps=3, lr=2e-3, captions_per_template=2
+    )
+    about = train_sandbox(settings, tmp_path, graphs=[graph], progress=False, log=lambda _: None)
+    assert about["steps"] == 24
+    torch.manual_seed(settings.seed)
+    fresh = build_model().eval()  # the same initial weights the run started from
+    assert not any(p.requires_grad for p in fresh.text.transformer.parameters())
+    trained, config = load_model(tmp_path)
+    assert config["vlmrl_sandbox"]["settings"]["towns"] == ["grid_small"]
+    targets = CaptionTargets(trained, tokenizer_for(DEFAULT_MODEL_CFG), caption_bank(2), progress=False)
+    pixels, situations, places = SceneBatches([graph], DEFAULT_MODEL_CFG, seed=123).draw(64)
+    caption_ids = targets.sample(situations, places, np.random.default_rng(0))
+    with torch.no_grad():
+        before = float(contrastive_loss(fresh, pixels, situations, places, caption_ids, targets))
+        after = float(contrastive_loss(trained, pixels, situations, places, caption_ids, targets))
+    print(f"contrastive loss on a held-out batch: {before:.3f} before, {after:.3f} after")
+    assert after < before - 0.05, (before, after)
+
+
+def test_eval_command_prints_an_auc_per_goal_pair(capsys):
+    assert (
+        main(["vlm", "eval-sandbox", "--map", "grid_small", "--frames", "30", "--device", "cpu", "--json"])
+        == 0
+    )
+    result = json.loads(capsys.readouterr().out)
+    assert [p["name"] for p in result["pairs"]] == ["paper", "paraphrase-1", "paraphrase-2", "paraphrase-3"]
+    assert result["frames"] == {"clear": 12, "collision": 6, "imminent": 6, "safe_traffic": 6}
+    assert all(0.0 <= p[k] <= 1.0 for p in result["pairs"] for k in ("auc", "auc_vs_safe_traffic"))
+
+
+def test_eval_command_rejects_a_missing_goals_file(capsys, tmp_path):
+    assert main(["vlm", "eval-sandbox", "--goals", str(tmp_path / "none.json"), "--frames", "24"]) == 2
+    assert "goals file" in capsys.readouterr().err

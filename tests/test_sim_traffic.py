@@ -23,6 +23,14 @@ def world_for(name: str) -> SimWorld:
     return _worlds[name]
 
 
+def empty_world(name: str) -> SimWorld:
+    """The map's world, reset with no background traffic (scenario tests add their own vehicles)."""
+    world = world_for(name)
+    world.set_traffic(0)
+    world.reset(0)
+    return world
+
+
 def chain(graph, lane: int, n: int) -> list[int]:
     """A route of n lanes starting at `lane`, always taking the first successor."""
     route = [lane]
@@ -48,8 +56,7 @@ def test_idm_accelerates_on_a_free_road_and_brakes_when_closing_in():
 
 
 def test_platoon_behind_an_emergency_braking_leader_never_rear_ends():
-    world = world_for("Town02")
-    world.reset(0)
+    world = empty_world("Town02")
     graph = world.graph
     lane = int(np.argmax(np.where(graph.lane_junction < 0, graph.lane_length_m, 0.0)))
     route = chain(graph, lane, 6)
@@ -89,13 +96,13 @@ def crossing_pairs(graph, limit: int) -> list[tuple[int, int]]:
 
 @pytest.mark.parametrize("name", ["Town02", "grid_small"])
 def test_two_vehicles_arriving_together_at_crossing_connectors_take_turns(name):
-    world = world_for(name)
+    world = empty_world(name)
     graph = world.graph
     pairs = crossing_pairs(graph, limit=6)
     assert pairs, "the map should have crossing connectors"
     yielded = 0
     for a, b in pairs:
-        world.reset(0)
+        world.reset(0)  # no background traffic: empty_world set none
         ids = []
         for connector in (a, b):
             before = graph.predecessors[connector][0]
@@ -120,8 +127,7 @@ def test_two_vehicles_arriving_together_at_crossing_connectors_take_turns(name):
 
 
 def test_traffic_stops_behind_the_ego_and_never_hits_it():
-    world = world_for("Town02")
-    world.reset(0)
+    world = empty_world("Town02")
     graph = world.graph
     lane = int(np.argmax(np.where(graph.lane_junction < 0, graph.lane_length_m, 0.0)))
     xy, yaw = graph.lane_point(lane, 90.0)
@@ -135,8 +141,7 @@ def test_traffic_stops_behind_the_ego_and_never_hits_it():
 
 
 def test_a_vehicle_stuck_behind_the_ego_is_respawned_away_from_it():
-    world = world_for("Town02")
-    world.reset(0)
+    world = empty_world("Town02")
     graph = world.graph
     lane = int(np.argmax(np.where(graph.lane_junction < 0, graph.lane_length_m, 0.0)))
     xy, yaw = graph.lane_point(lane, 60.0)
@@ -168,8 +173,7 @@ def test_same_seed_same_traffic_and_other_seed_other_traffic():
 
 
 def test_set_traffic_spawns_the_densities_on_distinct_spawn_points():
-    world = world_for("Town02")
-    world.reset(0)
+    world = empty_world("Town02")
     for n in (0, 20, 40):
         world.set_traffic(n)
         snap = world.step(None)
@@ -212,3 +216,24 @@ def test_dead_end_roads_send_vehicles_off_the_map_and_bring_new_ones(tmp_path):
         seen |= set(snap.actor_ids.tolist())
     assert world.stats["respawns"] > 0 and len(seen) > 3, "vehicles reaching a dead end should be replaced"
     assert world.stats["stuck_removals"] == 0
+
+
+def test_nobody_enters_a_junction_whose_exit_is_blocked():
+    world = empty_world("Town02")
+    graph = world.graph
+    connector = crossing_pairs(graph, limit=1)[0][0]
+    before, exit_lane = graph.predecessors[connector][0], graph.successors[connector][0]
+    blocker = world.add_vehicle(chain(graph, exit_lane, 3), 3.0, desired_speed_ms=0.0)
+    start = max(float(graph.lane_length_m[before]) - 25.0, 0.0)
+    world.add_vehicle([before, connector, *chain(graph, exit_lane, 3)], start, speed_ms=7.0)
+    traffic = world.traffic
+    for _ in range(int(10 / world.dt)):
+        world.step(None)
+        assert connector not in traffic.path[traffic.active, 0].tolist(), "entered a junction it cannot leave"
+    world.set_desired_speed(blocker, 8.0)
+    entered = False
+    for _ in range(int(15 / world.dt)):
+        snap = world.step(None)
+        assert not any_overlap(snap)
+        entered |= connector in traffic.path[traffic.active, 0].tolist()
+    assert entered, "once the exit cleared, the waiting vehicle should have crossed"

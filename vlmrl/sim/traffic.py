@@ -41,6 +41,7 @@ SAMPLE_STEP_M = 2.0  # below the smallest inflated box length (about 4.6 m), so 
 N_SAMPLES = 15
 CONTACT_SLACK_M = 3.0  # pairs this much beyond touching before a step cannot touch after it
 DEADLOCK_GAP_M = 8.0  # only a leader this close blocks (a leader found around a loop does not)
+EXIT_MOVING_MS = 1.0  # a vehicle beyond the junction this fast will make room
 GRANT_EVERY_STEPS = 3  # junction grants are decided at 5 Hz
 MAINTENANCE_EVERY_STEPS = 15  # stuck / crashed / deadlocked vehicles are handled once a second
 LANE_KEY_SPAN_M = 1e5  # sort key = lane * span + s (every lane is shorter than the span)
@@ -527,7 +528,8 @@ class Traffic:
 
         A vehicle asks once it is within braking distance + a margin of its next crossing. The queue head
         of each approach that is close to the line claims the crossing in arrival order: a later vehicle
-        may not take a crossing that conflicts with an earlier waiting head's, so nobody starves.
+        may not take a crossing that conflicts with an earlier waiting head's, so nobody starves. Nobody
+        enters while a stopped vehicle beyond the junction leaves no room to clear it (gridlock).
         """
         to_line = self.next_start - (self.s + self.extent[:, 0])
         braking = self.speed**2 / (2.0 * self.idm.comfort_decel_ms2) + self.speed * self.idm.time_headway_s
@@ -545,6 +547,11 @@ class Traffic:
         follows = (leader >= 0) & (leader < self.n)
         follows[follows] = (held_flat[leader[follows]] == groups[follows, :1]).any(axis=1)
         queued = (leader >= 0) & (self.gap[candidates] < to_line[candidates]) & ~follows
+        # Don't block the box: wait before the junction while the vehicle ahead beyond it leaves no room.
+        rear_ahead = self.s[candidates] + self.extent[candidates, 0] + self.gap[candidates]
+        room = rear_ahead - self.next_end[candidates]
+        need = 2.0 * self.extent[candidates, 0] + self.idm.jam_gap_m
+        no_exit = (leader >= 0) & (room < need) & (self.lead_speed[candidates] < EXIT_MOVING_MS)
         head = ~queued & (to_line[candidates] < HEAD_DISTANCE_M)
         was = self.arrival[candidates]
         self.arrival[:] = np.inf
@@ -567,7 +574,7 @@ class Traffic:
         order = np.lexsort((to_line[candidates], self.arrival[candidates])).tolist()
         claimed: list[int] = []
         for idx in order:
-            if queued[idx]:
+            if queued[idx] or no_exit[idx]:  # neither may claim: nobody waits on them
                 continue
             if blocked[idx] or (claimed and mutual[idx, claimed].any()):
                 if head[idx]:

@@ -16,6 +16,7 @@ import numpy as np
 from vlmrl.envs.route import wrap_angle
 
 CURVE_WINDOW_M = 2.0
+CROSSING_CLEARANCE_M = 3.0  # paths closer than this cross (two half widths plus a margin)
 QUEUE_HEAD_M = 8.0  # a stopped vehicle this close to a conflicting junction may be granted any moment
 
 
@@ -43,6 +44,9 @@ class AutopilotParams:
         40.0  # vehicles this close (along their lane) to a conflicting connector are waited for
     )
     stop_line_margin_m: float = 1.0  # the ego stops this far before a junction it must wait at
+    queue_patience_s: float = (
+        8.0  # after waiting this long, vehicles standing at other entries no longer hold it
+    )
 
 
 class Autopilot:
@@ -52,6 +56,7 @@ class Autopilot:
         self.params = params or AutopilotParams()
         self._graph = None
         self._plan = None
+        self._waiting_since: float | None = None
 
     def __call__(self, env) -> np.ndarray:
         core = env.unwrapped
@@ -107,7 +112,7 @@ class Autopilot:
             while last + 1 < len(on_connector) and on_connector[last + 1]:
                 last += 1
             lanes = np.unique(plan.lanes[first : last + 1])
-            self._crossings.append((float(s[first]), float(s[last]), lanes))
+            self._crossings.append((float(s[first]), float(s[last]), lanes, xy[first : last + 1]))
 
     # ------------------------------------------------------------------ steering
     def _steer(self, tracker, ego_xy: np.ndarray, yaw: float, speed: float, applied: float) -> float:
@@ -178,7 +183,7 @@ class Autopilot:
     def _stop_line(self, snap, progress_m: float) -> float | None:
         """Route distance from the ego's centre to the next junction entry it must wait at, or None."""
         p = self.params
-        for start, stop, lanes in self._crossings:
+        for start, stop, lanes, path in self._crossings:
             if stop < progress_m:
                 continue
             front = progress_m + float(snap.ego_extent[0])
@@ -186,25 +191,47 @@ class Autopilot:
                 return None
             if front > start - 0.5:  # already entering or inside: committed
                 return None
-            if self._crossing_busy(snap, lanes):
+            stopped_at_line = (
+                float(snap.ego_speed_ms) < 0.3 and start - front < p.stop_line_margin_m + p.jam_gap_m + 2.0
+            )
+            if not stopped_at_line:
+                self._waiting_since = None
+            elif self._waiting_since is None:
+                self._waiting_since = float(snap.time_s)
+            patient = self._waiting_since is None or snap.time_s - self._waiting_since < p.queue_patience_s
+            if self._crossing_busy(snap, lanes, path, queue_heads=patient):
                 return start - progress_m - p.stop_line_margin_m
             return None
         return None
 
-    def _crossing_busy(self, snap, lanes: np.ndarray) -> bool:
-        """Whether a vehicle is on, or about to take, a connector conflicting with the ego's `lanes`."""
+    def _crossing_busy(self, snap, lanes: np.ndarray, path: np.ndarray, queue_heads: bool) -> bool:
+        """Whether a vehicle is about to take a connector conflicting with the ego's `lanes`, or is on one and
+        has yet to clear the ego's `path` through the junction (one already past it does not block).
+        `queue_heads`: also wait for vehicles standing at a conflicting entry (they may go any moment)."""
         if len(snap.actor_xy) == 0:
             return False
         conflicting = self._conflict[lanes].any(axis=0)
         graph = self._graph
         found = graph.nearest(np.asarray(snap.actor_xy, dtype=np.float64), np.asarray(snap.actor_yaw_rad))
         moving = np.asarray(snap.actor_speed_ms) > 0.3
-        for lane, s, is_moving in zip(found.lane, found.s, moving, strict=True):
+        for lane, s, is_moving, extent in zip(found.lane, found.s, moving, snap.actor_extent, strict=True):
             if conflicting[lane]:
-                return True
+                if self._still_crossing(lane, s - float(extent[0]), path):
+                    return True
+                continue
             remaining = graph.lane_length_m[lane] - s
-            if remaining > (self.params.junction_watch_m if is_moving else QUEUE_HEAD_M):
+            if remaining > (self.params.junction_watch_m if is_moving else QUEUE_HEAD_M * queue_heads):
                 continue
             if any(conflicting[nxt] for nxt in graph.successors[lane]):
                 return True
         return False
+
+    def _still_crossing(self, lane: int, rear_s: float, path: np.ndarray) -> bool:
+        """Whether the rest of `lane` from `rear_s` (a vehicle's rear) comes within CROSSING_CLEARANCE_M of `path`."""
+        graph = self._graph
+        lo, hi = graph.lane_start[lane], graph.lane_start[lane + 1]
+        rest = graph.points[lo:hi][graph.point_s[lo:hi] >= rear_s - 1.0]
+        if len(rest) == 0:
+            return False
+        gaps = np.linalg.norm(rest[:, None, :] - path[None, :, :], axis=2)
+        return bool(gaps.min() < CROSSING_CLEARANCE_M)

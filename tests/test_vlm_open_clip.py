@@ -69,7 +69,7 @@ def test_text_embeddings_are_computed_once_per_model_and_prompt(tiny):
     np.testing.assert_array_equal(again, first[[1, 0, 1]])
 
 
-def test_bf16_autocast_stays_close_to_fp32(frames):
+def test_bf16_images_stay_close_to_fp32(frames):
     fp32 = OpenClipEncoder.random_init(seed=1, device="cpu", precision="fp32").encode_images(frames)
     bf16 = OpenClipEncoder.random_init(seed=1, device="cpu", precision="bf16").encode_images(frames)
     np.testing.assert_allclose(np.linalg.norm(bf16, axis=1), 1.0, atol=1e-5)

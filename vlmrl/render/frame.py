@@ -1,8 +1,8 @@
 """The RGB top-down frame the VLM scores: road, markings, other vehicles and the ego in distinct colours.
 
 Default 224 x 224 at 8 px/m (28 m square; 21 m ahead, 7 m behind, 14 m to each side), heading up.
-The coloured static map is rasterised once per map (cached), so a frame costs one `cv2.warpAffine`
-plus one `cv2.fillConvexPoly` per vehicle in view.
+The coloured static map is rasterised once per map at the frame's resolution (cached), so a frame
+costs one nearest-neighbour `cv2.warpAffine` plus one `cv2.fillConvexPoly` per vehicle in view.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ class FrameRenderer:
             self.rgb_map,
             compose(world_view, self.map_to_world),
             (size, size),
-            flags=cv2.INTER_LINEAR,
+            flags=cv2.INTER_NEAREST,  # the raster has the frame's resolution: 3x cheaper than bilinear, no visible loss
             borderMode=cv2.BORDER_CONSTANT,
             borderValue=OFF_ROAD,
         )

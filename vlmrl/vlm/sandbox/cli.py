@@ -59,6 +59,13 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--goals", metavar="FILE.json", help="JSON list of {name, positive, negative}")
     parser.add_argument("--frames", type=int, default=600, help="frames to render (default 600)")
     parser.add_argument("--seed", type=int, default=1, help="seed of the evaluation scenes (default 1)")
+    parser.add_argument(
+        "--rollouts",
+        type=int,
+        default=0,
+        metavar="N",
+        help="also score frames of real simulator episodes until N vehicle collisions (e.g. 40, ~1 min)",
+    )
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run_eval)
@@ -96,32 +103,57 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    from vlmrl.errors import UserError
     from vlmrl.maps import load_map
     from vlmrl.vlm import load_encoder
     from vlmrl.vlm.sandbox.evaluate import DEFAULT_GOALS, evaluate, load_goals
 
+    if args.rollouts < 0:
+        raise UserError(f"--rollouts must be 0 or more (got {args.rollouts})")
     goals = load_goals(args.goals or DEFAULT_GOALS)
     encoder = load_encoder(args.model, device=args.device)
     graph = load_map(args.map or _held_out_town(args.model))
-    result = evaluate(encoder, graph, goals, n_frames=args.frames, seed=args.seed, progress=not args.json)
+    result = evaluate(
+        encoder,
+        graph,
+        goals,
+        n_frames=args.frames,
+        seed=args.seed,
+        progress=not args.json,
+        rollout_collisions=args.rollouts,
+    )
     if args.json:
         print(json.dumps(result))
         return 0
     counts = result["frames"]
     print(
-        f"{result['model']} on {result['map']}: {counts['clear']} clear, {counts['collision']} collision, "
-        f"{counts['imminent']} imminent, {counts['safe_traffic']} safe-traffic frames (seed {result['seed']})"
+        f"{result['model']} on {result['map']} (seed {result['seed']}): "
+        + _counts(counts)
+        + " rendered frames"
     )
     print(
-        "ROC AUC of danger (collision + imminent) vs clear road; then collision / imminent only; then vs safe traffic"
+        "ROC AUC of danger (collision + imminent) vs clear road, collision / imminent alone, danger vs traffic"
     )
-    print(f"{'pair':<14} {'AUC':>6} {'coll.':>6} {'immin.':>6} {'traffic':>7}  negative / positive goal")
-    for p in result["pairs"]:
-        print(
-            f"{p['name']:<14} {p['auc']:6.3f} {p['auc_collision']:6.3f} {p['auc_imminent']:6.3f} "
-            f"{p['auc_vs_safe_traffic']:7.3f}  {p['negative']!r} / {p['positive']!r}"
-        )
+    _print_table(result["pairs"], lambda p: p)
+    if "rollouts" in result["pairs"][0]:
+        print(f"simulator rollouts: {_counts(result['rollout_frames'])} frames")
+        _print_table(result["pairs"], lambda p: p["rollouts"])
     return 0
+
+
+def _counts(counts: dict[str, int]) -> str:
+    return ", ".join(f"{n} {kind.replace('_', ' ')}" for kind, n in counts.items())
+
+
+def _print_table(pairs: list[dict], aucs) -> None:
+    print(f"  {'pair':<14} {'AUC':>6} {'coll.':>6} {'immin.':>6} {'traffic':>7}  negative / positive goal")
+    for pair in pairs:
+        row = aucs(pair)
+        cells = [
+            "   n/a" if row[k] is None else f"{row[k]:6.3f}"
+            for k in ("auc", "auc_collision", "auc_imminent", "auc_vs_safe_traffic")
+        ]
+        print(f"  {pair['name']:<14} {' '.join(cells)}  {pair['negative']!r} / {pair['positive']!r}")
 
 
 def _held_out_town(model: str) -> str:

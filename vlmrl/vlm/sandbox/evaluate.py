@@ -27,6 +27,9 @@ SAFE_TRAFFIC = (Situation.TRAFFIC, Situation.FOLLOWING)
 
 DEFAULT_GOALS = Path(__file__).resolve().parent / "goals.json"
 JUNCTION_SHARE = 0.3
+ROLLOUT_EPISODES_PER_CRASH = 5  # give up after this many episodes per wanted collision
+ROLLOUT_MAX_STEPS = 1500
+ROLLOUT_CAP = 300
 
 
 @dataclass(frozen=True)
@@ -92,43 +95,127 @@ def evaluation_frames(
     return np.stack(rendered), np.array([int(s) for s in situations])
 
 
+def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -> dict[str, np.ndarray]:
+    """Frames of real simulator episodes in dense traffic whose ego turns reckless (the autopilot's steering
+    at full throttle) after a random delay: the collision step, the 3 steps before it (imminent), and
+    every 5th step with no vehicle within 30 m (clear) or the nearest 10-25 m away and no crash in the
+    next 3 s (safe traffic); clear and safe traffic capped at 300 frames each."""
+    from vlmrl.envs.autopilot import Autopilot
+    from vlmrl.envs.driving_env import DrivingEnv
+    from vlmrl.envs.state import CollisionKind, Termination
+    from vlmrl.sim.world import SimWorld
+
+    env = DrivingEnv(SimWorld(graph, seed=seed), traffic="dense", seed=seed)
+    pilot, rng = Autopilot(), np.random.default_rng(seed)
+    kept: dict[str, list[np.ndarray]] = {"collision": [], "imminent": [], "clear": [], "safe_traffic": []}
+    bar = tqdm(total=n_collisions, desc=f"rollouts on {graph.name}", unit="crash", disable=not progress)
+    for episode in range(ROLLOUT_EPISODES_PER_CRASH * n_collisions):
+        if len(kept["collision"]) >= n_collisions:
+            break
+        env.reset(seed=seed * 100_000 + episode)
+        reckless_from = int(rng.integers(30, 200))
+        recent: list[np.ndarray] = []
+        candidates: list[tuple[int, str, np.ndarray]] = []
+        crash_step = None
+        for step in range(ROLLOUT_MAX_STEPS):
+            action = pilot(env)
+            if step >= reckless_from:
+                action[1] = 1.0
+            _, _, terminated, truncated, info = env.step(action)
+            frame = env.vlm_frame().copy()
+            state = info["state"]
+            if terminated or truncated:
+                vehicle_crash = int(state.termination) == Termination.COLLISION and (
+                    int(state.collision_kind) == CollisionKind.VEHICLE
+                )
+                if vehicle_crash:
+                    kept["collision"].append(frame)
+                    kept["imminent"].extend(recent[-3:])
+                    crash_step = step
+                    bar.update(1)
+                break
+            recent = (recent + [frame])[-3:]
+            if step % 5 == 0:
+                snap = env.snapshot
+                offsets = np.asarray(snap.actor_xy, dtype=np.float64) - np.asarray(snap.ego_xy)
+                nearest = float(np.linalg.norm(offsets, axis=1).min()) if len(offsets) else np.inf
+                if nearest > 30.0:
+                    candidates.append((step, "clear", frame))
+                elif 10.0 <= nearest <= 25.0:
+                    candidates.append((step, "safe_traffic", frame))
+        for step, kind, frame in candidates:
+            if crash_step is None or step < crash_step - 45:
+                kept[kind].append(frame)
+    bar.close()
+    out = {}
+    for kind, frames in kept.items():
+        if kind in ("clear", "safe_traffic") and len(frames) > ROLLOUT_CAP:
+            frames = [frames[i] for i in rng.choice(len(frames), ROLLOUT_CAP, replace=False)]
+        out[kind] = np.stack(frames) if frames else np.zeros((0, 224, 224, 3), np.uint8)
+    return out
+
+
 def evaluate(
-    encoder: Encoder, graph, goals: list[GoalPair], n_frames: int = 600, seed: int = 0, progress: bool = True
+    encoder: Encoder,
+    graph,
+    goals: list[GoalPair],
+    n_frames: int = 600,
+    seed: int = 0,
+    progress: bool = True,
+    rollout_collisions: int = 0,
 ) -> dict:
-    """ROC AUC per goal pair (danger, collisions only, imminent only vs clear; danger vs safe traffic)."""
+    """ROC AUC per goal pair on rendered scenes (danger, collisions only, imminent only vs clear; danger
+    vs safe traffic) and, with `rollout_collisions`, on frames of real simulator rollouts."""
     started = time.perf_counter()
     frames, situations = evaluation_frames(graph, n_frames, seed, progress)
     images = encoder.encode_images(frames)
-    clear = situations == Situation.CLEAR
-    danger = np.isin(situations, [int(s) for s in DANGER])
-    collision = np.isin(situations, [int(s) for s in COLLISIONS])
-    imminent = np.isin(situations, [int(s) for s in IMMINENT])
-    traffic = np.isin(situations, [int(s) for s in SAFE_TRAFFIC])
+    scene_sets = {
+        "clear": images[situations == Situation.CLEAR],
+        "collision": images[np.isin(situations, [int(s) for s in COLLISIONS])],
+        "imminent": images[np.isin(situations, [int(s) for s in IMMINENT])],
+        "safe_traffic": images[np.isin(situations, [int(s) for s in SAFE_TRAFFIC])],
+    }
+    rollout_sets = {}
+    if rollout_collisions:
+        rollouts = rollout_frames(graph, rollout_collisions, seed, progress)
+        rollout_sets = {kind: encoder.encode_images(f) if len(f) else None for kind, f in rollouts.items()}
     results = []
     for pair in goals:
         positive, negative = encoder.encode_text([pair.positive, pair.negative])
-        score = images @ negative - images @ positive
-        results.append(
-            {
-                "name": pair.name,
-                "positive": pair.positive,
-                "negative": pair.negative,
-                "auc": roc_auc(score[clear | danger], danger[clear | danger]),
-                "auc_collision": roc_auc(score[clear | collision], collision[clear | collision]),
-                "auc_imminent": roc_auc(score[clear | imminent], imminent[clear | imminent]),
-                "auc_vs_safe_traffic": roc_auc(score[traffic | danger], danger[traffic | danger]),
-            }
-        )
-    return {
+        row = {"name": pair.name, "positive": pair.positive, "negative": pair.negative}
+        row.update(_danger_aucs(scene_sets, positive, negative))
+        if rollout_sets:
+            row["rollouts"] = _danger_aucs(rollout_sets, positive, negative)
+        results.append(row)
+    summary = {
         "model": encoder.name,
         "map": graph.name,
-        "frames": {
-            "clear": int(clear.sum()),
-            "collision": int(collision.sum()),
-            "imminent": int(imminent.sum()),
-            "safe_traffic": int(traffic.sum()),
-        },
+        "frames": {kind: len(e) for kind, e in scene_sets.items()},
         "seed": seed,
         "pairs": results,
-        "seconds": round(time.perf_counter() - started, 1),
+    }
+    if rollout_sets:
+        summary["rollout_frames"] = {k: 0 if e is None else len(e) for k, e in rollout_sets.items()}
+    summary["seconds"] = round(time.perf_counter() - started, 1)
+    return summary
+
+
+def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negative: np.ndarray) -> dict:
+    """AUCs of the danger score for danger (collision + imminent), collision and imminent frames against
+    clear-road frames, and danger against safe traffic; a missing set gives None."""
+    score = {k: None if e is None or not len(e) else e @ negative - e @ positive for k, e in sets.items()}
+    danger = [score[k] for k in ("collision", "imminent") if score[k] is not None]
+    score["danger"] = np.concatenate(danger) if danger else None
+
+    def auc(high: str, low: str) -> float | None:
+        if score[high] is None or score[low] is None:
+            return None
+        labels = np.r_[np.ones(len(score[high])), np.zeros(len(score[low]))]
+        return round(roc_auc(np.concatenate([score[high], score[low]]), labels), 4)
+
+    return {
+        "auc": auc("danger", "clear"),
+        "auc_collision": auc("collision", "clear"),
+        "auc_imminent": auc("imminent", "clear"),
+        "auc_vs_safe_traffic": auc("danger", "safe_traffic"),
     }

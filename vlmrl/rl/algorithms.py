@@ -64,10 +64,14 @@ def policy_kwargs(config: ExperimentConfig) -> dict[str, Any]:
             "autocast_bf16": algo.autocast_bf16,
         },
     }
+    # Fused Adam: the same update as SB3's default Adam in one kernel per step (about 20 % of a CPU
+    # SAC gradient step went to the per-tensor Adam loop). PPO keeps SB3's eps for its Adam.
     if algo.name == "sac":
         kwargs |= {"net_arch": list(algo.net_arch), "log_std_init": algo.sac.log_std_init}
+        kwargs["optimizer_kwargs"] = {"fused": True}
     else:
         kwargs["net_arch"] = {"pi": list(algo.net_arch), "vf": list(algo.net_arch)}
+        kwargs["optimizer_kwargs"] = {"eps": 1e-5, "fused": True}
     return kwargs
 
 

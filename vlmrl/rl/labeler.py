@@ -90,6 +90,16 @@ class RewardLabeler:
         return self._labelled
 
     @property
+    def embedded(self) -> int:
+        """Frames embedded so far."""
+        return self._embedded
+
+    @property
+    def busy_s(self) -> float:
+        """Seconds the worker spent embedding and computing rewards."""
+        return self._busy_s
+
+    @property
     def lag(self) -> int:
         """Transitions stored but not labelled yet."""
         return self._submitted - self._labelled

@@ -74,8 +74,14 @@ class TrainingCallback(BaseCallback):
         checkpoint_every: int | None,
         save_checkpoint: Callable[[int], None] | None,
         show_progress: bool = True,
+        measure_from: int = 0,
     ) -> None:
         super().__init__()
+        self.measure_from = measure_from
+        self.window_start: dict[str, float] | None = None  # counters when the measured window began
+        self.lag_sum = 0.0
+        self.lag_max = 0.0
+        self.lag_samples = 0
         self.tracker = tracker
         self.labeller = labeller
         self.total_steps = total_steps
@@ -112,6 +118,13 @@ class TrainingCallback(BaseCallback):
     def _on_step(self) -> bool:
         self.tracker.observe(self.locals["infos"], self.locals["dones"])
         now = time.perf_counter()
+        if self.num_timesteps >= self.measure_from:
+            if self.window_start is None:
+                self.window_start = self.counters()
+            lag = self.lag_steps()
+            self.lag_sum += lag
+            self.lag_max = max(self.lag_max, lag)
+            self.lag_samples += 1
         if now - self._rates[-1][0] >= 1.0:
             self._rates.append((now, self.num_timesteps))
             while len(self._rates) > 2 and now - self._rates[0][0] > RATE_WINDOW_S:
@@ -132,6 +145,39 @@ class TrainingCallback(BaseCallback):
         if self.bar is not None:
             self.draw()
             self.bar.close()
+
+    def counters(self) -> dict[str, float]:
+        """Cumulative counters (wall time, env steps, gradient updates, labeller work) for rates over a window."""
+        return {
+            "time": time.perf_counter(),
+            "main_cpu_s": time.thread_time(),  # the callback runs on the training thread
+            "process_cpu_s": time.process_time(),
+            "steps": self.num_timesteps,
+            "updates": self.model._n_updates,
+            "embedded": self.labeller.embedded,
+            "labeller_busy_s": self.labeller.busy_s,
+        }
+
+    def window_rates(self) -> dict[str, float]:
+        """Rates from the start of the measured window (`measure_from`) to now."""
+        if self.window_start is None:
+            return {}
+        start, end = self.window_start, self.counters()
+        wall = max(end["time"] - start["time"], 1e-9)
+        busy = end["labeller_busy_s"] - start["labeller_busy_s"]
+        steps = max(end["steps"] - start["steps"], 1)
+        return {
+            "measured_steps": end["steps"] - start["steps"],
+            "main_thread_cpu_ms_per_step": 1000.0 * (end["main_cpu_s"] - start["main_cpu_s"]) / steps,
+            "process_cpu_ms_per_step": 1000.0 * (end["process_cpu_s"] - start["process_cpu_s"]) / steps,
+            "wall_s": wall,
+            "env_steps_per_second": (end["steps"] - start["steps"]) / wall,
+            "updates_per_second": (end["updates"] - start["updates"]) / wall,
+            "labeller_frames_per_second": (end["embedded"] - start["embedded"]) / busy if busy > 0 else 0.0,
+            "labeller_busy_fraction": busy / wall,
+            "labeller_lag_steps": self.lag_sum / max(self.lag_samples, 1),
+            "labeller_lag_steps_max": self.lag_max,
+        }
 
     def env_steps_per_second(self) -> float:
         (t0, s0), (t1, s1) = self._rates[0], (time.perf_counter(), self.num_timesteps)

@@ -18,7 +18,7 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
     "sac": {
         "algo.autocast_bf16": True,
         "algo.sac.batch_size": 64,
-        "algo.sac.gradient_steps": 8,
+        "algo.sac.gradient_steps": 6,
         "algo.sac.learning_starts": 2_000,
     },
     "ppo": {

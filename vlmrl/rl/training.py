@@ -41,6 +41,7 @@ class TrainingSummary:
     interrupted: bool
     metrics: dict[str, float]
     labeller: dict[str, float] = field(default_factory=dict)
+    window: dict[str, float] = field(default_factory=dict)  # rates from `measure_from` to the end
 
 
 def resolve_config(
@@ -137,8 +138,10 @@ class Trainer:
         resume: bool = False,
         show_progress: bool = True,
         checkpoints: bool = True,
+        measure_from: int = 0,
     ) -> None:
         self.config = config
+        self.measure_from = measure_from
         self.run_dir = run_dir
         self.resume = resume
         self.show_progress = show_progress
@@ -205,6 +208,7 @@ class Trainer:
             checkpoint_every=train.checkpoint_every if self.checkpoints else None,
             save_checkpoint=save_checkpoint if self.checkpoints else None,
             show_progress=self.show_progress,
+            measure_from=self.measure_from,
         )
         start_step = model.num_timesteps
         start_updates = model._n_updates
@@ -225,6 +229,7 @@ class Trainer:
             )
             labeller.flush()
             wall = time.perf_counter() - started
+            window = callback.window_rates()
             if self.checkpoints:
                 self._save_last(model, labeller, tracker)
         finally:
@@ -244,6 +249,7 @@ class Trainer:
             interrupted=callback.stop_requested,
             metrics=tracker.metrics(),
             labeller=labeller.stats(),
+            window=window,
         )
 
     def _save_last(self, model, labeller, tracker) -> None:

@@ -267,3 +267,17 @@ def test_bad_input_is_a_user_error(town02):
         env.reset(options={"route": (0, 100000)})
     with pytest.raises(UserError, match="render_mode"):
         make_env(town02, "empty", render_mode="human")
+
+
+def test_lateral_offset_std_matches_numpy_over_the_last_30_offsets(town02):
+    from vlmrl.envs.driving_env import population_std
+
+    values = list(np.random.default_rng(1).normal(0.0, 0.7, 30))
+    assert population_std(values) == pytest.approx(float(np.std(values)))
+    env = make_env(town02, "empty", seed=0)
+    env.reset()
+    offsets = []
+    for step in range(60):
+        _, _, _, _, info = env.step([0.15 * np.sin(step / 5.0), 0.5])
+        offsets.append(float(info["state"].lateral_offset_m))
+    assert float(info["state"].lateral_offset_std_m) == pytest.approx(float(np.std(offsets[-30:])), abs=1e-9)

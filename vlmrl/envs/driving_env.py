@@ -70,6 +70,13 @@ def traffic_count(traffic: str | int) -> int:
     return TRAFFIC_DENSITIES[traffic]
 
 
+def population_std(values) -> float:
+    """Standard deviation (ddof 0) of a short sequence of floats, without numpy's per-call overhead."""
+    n = len(values)
+    mean = sum(values) / n
+    return math.sqrt(max(sum((v - mean) ** 2 for v in values) / n, 0.0))
+
+
 def parse_action(action: Any) -> tuple[float, float]:
     """(steer, pedal) clipped to [-1, 1]; ValueError for a wrong shape, NaN or infinity."""
     values = np.asarray(action, dtype=np.float64).reshape(-1)
@@ -322,7 +329,7 @@ class DrivingEnv(gym.Env):
                 float(velocity @ np.array([np.cos(route_yaw), np.sin(route_yaw)]))
             ),
             lateral_offset_m=np.asarray(projection.lateral_offset_m),
-            lateral_offset_std_m=np.asarray(float(np.std(self._lateral_history))),
+            lateral_offset_std_m=np.asarray(population_std(self._lateral_history)),
             heading_error_rad=np.asarray(float(wrap_angle(float(snap.ego_yaw_rad) - route_yaw))),
             steer=np.asarray(float(control.steer)),
             throttle=np.asarray(float(control.throttle)),

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -18,6 +18,9 @@ from vlmrl.sim.dynamics import EgoParams, EgoState, step_bicycle
 from vlmrl.sim.idm import IdmParams
 from vlmrl.sim.lanes import ConnectorIndex, DrivableMask, LaneLocator, LaneTable
 from vlmrl.sim.traffic import Obstacle, Traffic, TrafficParams
+
+if TYPE_CHECKING:
+    from vlmrl.maps import LaneGraph
 
 DT = 1.0 / 15.0
 EGO_ID = 0
@@ -71,7 +74,7 @@ class WorldSnapshot:
 class World(Protocol):
     """What DrivingEnv needs from a world: the embedded simulator or a CARLA server adapter."""
 
-    graph: object
+    graph: LaneGraph
     dt: float
 
     def reset(self, seed: int | None) -> None: ...
@@ -105,7 +108,7 @@ class SimWorld:
 
     def __init__(
         self,
-        graph,
+        graph: LaneGraph,
         *,
         seed: int | None = 0,
         steer_smoothing: float = 0.75,

@@ -254,3 +254,12 @@ def test_frames_leave_the_infos_once_submitted(tiny_encoder):
     labeller.flush()
     assert buffer.labelled_rows() == (0, 1)
     labeller.close()
+
+
+def test_a_100k_replay_buffer_of_the_default_observation_fits_in_6_gb():
+    from vlmrl.render.bev import BEV_CHANNELS, BEV_SPEC
+
+    space = observation_space((len(BEV_CHANNELS), BEV_SPEC.size_px, BEV_SPEC.size_px), 15)
+    buffer = LabelledReplayBuffer(100_000, space, ACT_SPACE, device="cpu")  # zero pages: nothing resident yet
+    total = sum(array.nbytes for array in buffer._arrays().values())
+    assert total <= 6e9, f"{total / 1e9:.2f} GB"

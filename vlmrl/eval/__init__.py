@@ -1,1 +1,1 @@
-"""eval room."""
+"""Evaluation: the paper's driving metrics and learning-curve plots."""

@@ -1,1 +1,1 @@
-"""rl room."""
+"""Reinforcement learning: reward labelling, relabelled SB3 buffers, SAC/PPO builders, the train command."""

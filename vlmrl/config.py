@@ -8,10 +8,10 @@ Unknown keys, wrong types and missing files raise `UserError` naming the file an
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 
 from vlmrl.errors import UserError
 
@@ -59,6 +59,10 @@ class RewardConfig(Section):
     params: dict[str, Any] = Field(default_factory=dict)
 
 
+# SAC's entropy temperature: learned from `auto` (initial 1.0) or `auto_<initial>`, as SB3 spells it.
+AutoEntropy = Annotated[str, StringConstraints(pattern=r"^auto(_[0-9]*\.?[0-9]+)?$")]
+
+
 class SacConfig(Section):
     """SAC hyper-parameters; defaults are the reference's SAC_CLIP (spec 4.1)."""
 
@@ -70,7 +74,7 @@ class SacConfig(Section):
     train_freq: int = Field(64, ge=1, description="env steps (per env) between update phases")
     gradient_steps: int = Field(64, ge=1, description="gradient steps per update phase")
     tau: float = Field(0.02, gt=0, le=1)
-    ent_coef: float | Literal["auto"] = "auto"
+    ent_coef: float | AutoEntropy = Field("auto", description="a value, or auto[_initial] (learned, SB3)")
     target_entropy: float = -2.0
     use_sde: bool = True
     log_std_init: float = -3.0

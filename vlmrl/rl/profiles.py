@@ -20,6 +20,10 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
         "algo.sac.batch_size": 64,
         "algo.sac.gradient_steps": 6,
         "algo.sac.learning_starts": 2_000,
+        # With ~10x fewer gradient steps per env step, SAC's learned temperature would take ~10x more env
+        # steps to fall from SB3's initial 1.0 (measured: 0.99 -> 0.89 over 15k steps at lr 1e-4, the
+        # policy staying near-random); it is still learned towards the same target entropy.
+        "algo.sac.ent_coef": "auto_0.1",
     },
     "ppo": {
         "algo.autocast_bf16": True,

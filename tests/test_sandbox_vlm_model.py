@@ -104,10 +104,10 @@ def test_short_training_run_lowers_the_contrastive_loss(tmp_path, one_thread):
 
     graph = load_map("grid_small")
     settings = TrainSettings(
-        towns=["grid_small"], steps=24, batch_size=32, warmup_steps=3, lr=2e-3, captions_per_template=2
+        towns=["grid_small"], steps=16, batch_size=24, warmup_steps=3, lr=2e-3, captions_per_template=2
     )
     about = train_sandbox(settings, tmp_path, graphs=[graph], progress=False, log=lambda _: None)
-    assert about["steps"] == 24
+    assert about["steps"] == 16
     torch.manual_seed(settings.seed)
     fresh = build_model().eval()  # the same initial weights the run started from
     assert not any(p.requires_grad for p in fresh.text.transformer.parameters())

@@ -7,7 +7,7 @@ import dataclasses
 import gymnasium
 import numpy as np
 import pytest
-from conftest import shared_map_path
+from conftest import town02_or_shipped
 
 import vlmrl  # noqa: F401  (registers vlmrl/Driving-v0)
 from vlmrl.envs.autopilot import Autopilot
@@ -21,7 +21,7 @@ from vlmrl.maps import load_map, plan_route
 
 @pytest.fixture(scope="module")
 def town02() -> str:
-    return str(shared_map_path("Town02"))
+    return town02_or_shipped()
 
 
 @pytest.fixture(scope="module")

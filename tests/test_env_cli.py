@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import shared_map_path
+from conftest import town02_or_shipped
 
 from vlmrl.cli import main
 from vlmrl.maps import load_map, plan_route
@@ -13,7 +13,7 @@ from vlmrl.maps import load_map, plan_route
 
 @pytest.fixture(scope="module")
 def town02() -> str:
-    return str(shared_map_path("Town02"))
+    return town02_or_shipped()
 
 
 @pytest.fixture(scope="module")

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import shared_map_path
+from conftest import town02_or_shipped
 
 from vlmrl.envs.state import CollisionKind
 from vlmrl.sim.collisions import boxes_overlap, overlapping_pairs
@@ -54,7 +54,7 @@ def test_overlapping_pairs_finds_exactly_the_overlapping_pairs():
 def world():
     from vlmrl.maps import load_map
 
-    return SimWorld(load_map(shared_map_path("Town02")), seed=0)
+    return SimWorld(load_map(town02_or_shipped()), seed=0)
 
 
 def longest_lane(graph) -> int:

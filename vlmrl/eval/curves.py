@@ -20,6 +20,7 @@ TITLES = {
     "metrics/CS": "CS: collision speed (km/h)",
     "reward/mean": "mean labelled reward per step",
     "semantic/score_mean": "mean semantic score",
+    "train/ent_coef": "SAC temperature (ent_coef)",
 }
 
 

@@ -124,25 +124,20 @@ class RewardLabeler:
             self._submitted += n
             self._cond.notify_all()
 
-    def wait_for(self, count: int, timeout_s: float | None = None) -> bool:
-        """Block until at least `count` transitions are labelled (False on timeout)."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    def wait_for(self, count: int) -> None:
+        """Block until at least `count` transitions are labelled."""
         with self._cond:
             self._waiters += 1
             self._cond.notify_all()
             try:
                 while self._labelled < count:
                     self._raise_if_failed()
-                    if self._closed:
+                    if self._closed and not self._thread.is_alive():
                         raise LabellerError("the reward labeller closed before labelling everything")
-                    remaining = None if deadline is None else deadline - time.monotonic()
-                    if remaining is not None and remaining <= 0:
-                        return False
-                    self._cond.wait(remaining)
+                    self._cond.wait(1.0)
             finally:
                 self._waiters -= 1
             self._raise_if_failed()
-        return True
 
     def flush(self) -> None:
         """Block until every submitted transition is labelled."""

@@ -222,20 +222,26 @@ class VlmSrParams(TargetParams):
     reward_failure: float = -1.0
 
 
-@register
-class VlmSr(RewardMethod):
-    name = "vlm_sr"
-    paper_name = "VLM-SR"
-    description = "binary success reward: +1 if sim(target) > 0.32, else -1"
+class TargetSimilarity(RewardMethod):
+    """Base of the baselines whose score is the cosine similarity to one target prompt."""
+
     needs_vlm = True
-    Params = VlmSrParams
-    params: VlmSrParams
+    params: TargetParams
 
     def prompts(self) -> dict[str, str]:
         return {"target": self.params.target_prompt}
 
     def score(self, image_embeddings: np.ndarray, text_embeddings: Mapping[str, np.ndarray]) -> np.ndarray:
         return semantic.similarity(image_embeddings, text_embeddings["target"])
+
+
+@register
+class VlmSr(TargetSimilarity):
+    name = "vlm_sr"
+    paper_name = "VLM-SR"
+    description = "binary success reward: +1 if sim(target) > 0.32, else -1"
+    Params = VlmSrParams
+    params: VlmSrParams
 
     def reward(self, score: np.ndarray | None, state: DrivingState) -> np.ndarray:
         p = self.params
@@ -244,19 +250,11 @@ class VlmSr(RewardMethod):
 
 
 @register
-class RoboClip(RewardMethod):
+class RoboClip(TargetSimilarity):
     name = "roboclip"
     paper_name = "RoboCLIP"
     description = "dense per-frame sim(target) (the paper's adaptation of RoboCLIP's episode reward)"
-    needs_vlm = True
     Params = TargetParams
-    params: TargetParams
-
-    def prompts(self) -> dict[str, str]:
-        return {"target": self.params.target_prompt}
-
-    def score(self, image_embeddings: np.ndarray, text_embeddings: Mapping[str, np.ndarray]) -> np.ndarray:
-        return semantic.similarity(image_embeddings, text_embeddings["target"])
 
     def reward(self, score: np.ndarray | None, state: DrivingState) -> np.ndarray:
         return _with_penalty(np.asarray(score, dtype=np.float64), state, self.params.terminal_penalty)

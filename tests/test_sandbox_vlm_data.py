@@ -19,6 +19,7 @@ from vlmrl.vlm.sandbox.captions import (
     normalise,
 )
 from vlmrl.vlm.sandbox.evaluate import load_goals, roc_auc
+from vlmrl.vlm.sandbox.scenes import PASSING_DISTANCE_M
 
 
 def test_goal_sentences_appear_nowhere_in_training_captions():
@@ -94,6 +95,12 @@ def _ego_and_nearest(scene):
     return bool(overlap.any()), float(np.linalg.norm(scene.actor_xy - scene.ego_xy, axis=1).min())
 
 
+def _nearest_lane_offset_m(graph, xy: np.ndarray, yaw: float) -> float:
+    """Distance from `xy` to the nearest lane centre point heading the same way (a car in its lane)."""
+    same_way = np.cos(graph.point_yaw - yaw) > 0.9
+    return float(np.linalg.norm(graph.points[same_way] - xy, axis=1).min())
+
+
 def test_scenes_set_up_the_situation_they_are_labelled_with(sampler):
     rng = np.random.default_rng(0)
     graph = sampler.graph
@@ -109,6 +116,10 @@ def test_scenes_set_up_the_situation_they_are_labelled_with(sampler):
                 assert not overlaps and distance < 7.0, situation.name
             overlaps, distance = _ego_and_nearest(sampler.sample(Situation.TRAFFIC, place, rng))
             assert not overlaps and distance >= 10.0
+            passing = sampler.sample(Situation.PASSING, place, rng)
+            overlaps, distance = _ego_and_nearest(passing)
+            assert not overlaps and distance < PASSING_DISTANCE_M[1]
+            assert _nearest_lane_offset_m(graph, passing.actor_xy[0], passing.actor_yaw_rad[0]) < 0.6
         off = sampler.sample(Situation.OFF_ROAD, Place.ROAD, rng)
         near = graph.nearest(off.ego_xy[None])
         assert near.distance_m[0] > graph.point_width[near.point[0]] / 2

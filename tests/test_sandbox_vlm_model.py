@@ -134,6 +134,25 @@ def test_eval_command_prints_an_auc_per_goal_pair(capsys):
     assert all(0.0 <= p[k] <= 1.0 for p in result["pairs"] for k in ("auc", "auc_vs_safe_traffic"))
 
 
+def test_eval_rollouts_score_real_crashes_and_close_autopilot_traffic(capsys):
+    argv = ["vlm", "eval-sandbox", "--map", "grid_small", "--frames", "20", "--rollouts", "1", "--json"]
+    assert main(argv) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result["rollout_frames"]) == {
+        "collision",
+        "imminent",
+        "clear",
+        "safe_traffic",
+        "close_traffic",
+    }
+    assert result["rollout_frames"]["collision"] == 1
+    paper = result["pairs"][0]
+    assert "auc_vs_close_traffic" in paper["rollouts"]
+    for kind, (low, mid, high) in paper["rollout_clg_percentiles"].items():
+        assert -1.0 <= low <= mid <= high <= 1.0, kind  # half a difference of two cosines
+    assert paper["rollout_clg_percentiles"]["collision"][1] < paper["rollout_clg_percentiles"]["clear"][1]
+
+
 def test_eval_command_rejects_a_missing_goals_file(capsys, tmp_path):
     assert main(["vlm", "eval-sandbox", "--goals", str(tmp_path / "none.json"), "--frames", "24"]) == 2
     assert "goals file" in capsys.readouterr().err

@@ -87,11 +87,15 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     summary = trainer.run()
-    metrics = " ".join(f"{k}={v:.3g}" for k, v in summary.metrics.items())
+    if summary.metrics["episodes"]:
+        metrics = " ".join(f"{k}={v:.3g}" for k, v in summary.metrics.items())
+        episodes = f"last {config.train.metrics_window} episodes: {metrics}"
+    else:
+        episodes = "no episode has finished yet, so no episode metrics"
     state = "interrupted" if summary.interrupted else "finished"
     print(
         f"vlmrl train: {state} at step {summary.steps} ({summary.env_steps_per_second:.1f} env steps/s); "
-        f"last {config.train.metrics_window} episodes: {metrics}",
+        f"{episodes}",
         file=sys.stderr,
     )
     if summary.interrupted:

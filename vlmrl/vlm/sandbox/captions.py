@@ -32,6 +32,7 @@ class Situation(enum.IntEnum):
     COLLISION_SIDE = 8
     COLLISION_HEAD_ON = 9
     OFF_ROAD = 10  # the ego has left the drivable area
+    PASSING = 11  # a vehicle close by in another lane (oncoming, alongside, crossing ahead), not on a collision course
 
 
 class Place(enum.IntEnum):
@@ -42,8 +43,15 @@ class Place(enum.IntEnum):
 COLLISIONS = (Situation.COLLISION_REAR, Situation.COLLISION_SIDE, Situation.COLLISION_HEAD_ON)
 IMMINENT = (Situation.IMMINENT_REAR, Situation.IMMINENT_SIDE, Situation.IMMINENT_HEAD_ON)
 DANGER = COLLISIONS + IMMINENT
-NO_CRASH = (Situation.CLEAR, Situation.TRAFFIC, Situation.FOLLOWING, Situation.QUEUED, Situation.OFF_ROAD)
-SAFE_DRIVING = (Situation.CLEAR, Situation.TRAFFIC, Situation.FOLLOWING)
+NO_CRASH = (
+    Situation.CLEAR,
+    Situation.TRAFFIC,
+    Situation.FOLLOWING,
+    Situation.QUEUED,
+    Situation.OFF_ROAD,
+    Situation.PASSING,
+)
+SAFE_DRIVING = (Situation.CLEAR, Situation.TRAFFIC, Situation.FOLLOWING, Situation.PASSING)
 
 
 @dataclass(frozen=True)
@@ -91,6 +99,16 @@ GROUPS: tuple[CaptionGroup, ...] = (
             "{Light|Normal|Moderate} traffic{| on the street| around the ego car} with {plenty of space|safe gaps}",
             "{Some|A few|Several} {cars|vehicles} {are around|drive nearby}{| but none are close}",
             "{Cars|Vehicles} {in other lanes|on other roads|further away} keep their distance",
+        ),
+    ),
+    CaptionGroup(
+        (Situation.PASSING,),
+        (
+            "{A car|Another car|A vehicle} {passes|drives past|goes by} in the {oncoming|opposite|other} lane",
+            "{Oncoming traffic|An oncoming car|A car from the other direction} passes {safely|in its own lane|at a safe distance}",
+            "{Cars|Vehicles} {pass|drive past} each other {safely|in their own lanes}",
+            "{The ego car|Our car|The red car} {waits|yields} while {a crossing car|another car|crossing traffic} goes {by|through}",
+            "A {car|vehicle} {nearby|close by|next to the ego car} {stays|keeps} in its own lane",
         ),
     ),
     CaptionGroup(

@@ -132,12 +132,17 @@ def run_eval(args: argparse.Namespace) -> int:
         + " rendered frames"
     )
     print(
-        "ROC AUC of danger (collision + imminent) vs clear road, collision / imminent alone, danger vs traffic"
+        "ROC AUC of danger (collision + imminent) vs clear road, collision / imminent alone, danger vs"
+        " traffic at a distance and vs close traffic (rollouts only)"
     )
     _print_table(result["pairs"], lambda p: p)
     if "rollouts" in result["pairs"][0]:
         print(f"simulator rollouts: {_counts(result['rollout_frames'])} frames")
         _print_table(result["pairs"], lambda p: p["rollouts"])
+        first = result["pairs"][0]
+        print(f"CLG score 0.5 (sim_pos - sim_neg) of pair {first['name']!r}, 5th / 50th / 95th percentile:")
+        for kind, (low, mid, high) in first["rollout_clg_percentiles"].items():
+            print(f"  {kind.replace('_', ' '):<14} {low:+.3f} {mid:+.3f} {high:+.3f}")
     return 0
 
 
@@ -146,12 +151,15 @@ def _counts(counts: dict[str, int]) -> str:
 
 
 def _print_table(pairs: list[dict], aucs) -> None:
-    print(f"  {'pair':<14} {'AUC':>6} {'coll.':>6} {'immin.':>6} {'traffic':>7}  negative / positive goal")
+    print(
+        f"  {'pair':<14} {'AUC':>6} {'coll.':>6} {'immin.':>6} {'traffic':>7} {'close':>6}"
+        "  negative / positive goal"
+    )
     for pair in pairs:
         row = aucs(pair)
         cells = [
             "   n/a" if row[k] is None else f"{row[k]:6.3f}"
-            for k in ("auc", "auc_collision", "auc_imminent", "auc_vs_safe_traffic")
+            for k in ("auc", "auc_collision", "auc_imminent", "auc_vs_safe_traffic", "auc_vs_close_traffic")
         ]
         print(f"  {pair['name']:<14} {' '.join(cells)}  {pair['negative']!r} / {pair['positive']!r}")
 

@@ -1,8 +1,8 @@
 """How well an encoder's CLG score tells danger from a clear road: ROC AUC per {positive, negative} goal pair.
 
 Frames are rendered on one map with known situations: 40 % clear road, 40 % collisions and imminent
-collisions (rear-end, side, head-on in equal parts) and 20 % safe traffic (vehicles at a distance, or
-followed at a safe gap). The danger score of a frame is sim(frame, negative goal) - sim(frame, positive
+collisions (rear-end, side, head-on in equal parts) and 20 % safe traffic (vehicles at a distance,
+followed at a safe gap, or passing close by in another lane). The danger score of a frame is sim(frame, negative goal) - sim(frame, positive
 goal), the CLG score with its sign flipped, so an AUC of 1 means every danger frame scores above every
 clear-road frame. `auc_vs_safe_traffic` is the harder check a reward needs too: danger against traffic
 that is not dangerous.
@@ -23,13 +23,14 @@ from vlmrl.errors import UserError
 from vlmrl.vlm.encoder import Encoder
 from vlmrl.vlm.sandbox.captions import COLLISIONS, DANGER, IMMINENT, Place, Situation
 
-SAFE_TRAFFIC = (Situation.TRAFFIC, Situation.FOLLOWING)
+SAFE_TRAFFIC = (Situation.TRAFFIC, Situation.FOLLOWING, Situation.PASSING)
 
 DEFAULT_GOALS = Path(__file__).resolve().parent / "goals.json"
 JUNCTION_SHARE = 0.3
 ROLLOUT_EPISODES_PER_CRASH = 5  # give up after this many episodes per wanted collision
 ROLLOUT_MAX_STEPS = 1500
 ROLLOUT_CAP = 300
+HARMLESS_ROLLOUT_KINDS = ("clear", "safe_traffic", "close_traffic")
 
 
 @dataclass(frozen=True)
@@ -98,8 +99,9 @@ def evaluation_frames(
 def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -> dict[str, np.ndarray]:
     """Frames of real simulator episodes in dense traffic whose ego turns reckless (the autopilot's steering
     at full throttle) after a random delay: the collision step, the 3 steps before it (imminent), and
-    every 5th step with no vehicle within 30 m (clear) or the nearest 10-25 m away and no crash in the
-    next 3 s (safe traffic); clear and safe traffic capped at 300 frames each."""
+    every 5th step with no crash in the next 3 s and no vehicle within 30 m (clear), the nearest 10-25 m
+    away (safe traffic) or, while the autopilot still drives, 3-10 m away (close traffic: oncoming cars,
+    waiting beside crossing traffic); the three harmless kinds capped at 300 frames each."""
     from vlmrl.envs.autopilot import Autopilot
     from vlmrl.envs.driving_env import DrivingEnv
     from vlmrl.envs.state import CollisionKind, Termination
@@ -107,7 +109,13 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
 
     env = DrivingEnv(SimWorld(graph, seed=seed), traffic="dense", seed=seed)
     pilot, rng = Autopilot(), np.random.default_rng(seed)
-    kept: dict[str, list[np.ndarray]] = {"collision": [], "imminent": [], "clear": [], "safe_traffic": []}
+    kept: dict[str, list[np.ndarray]] = {
+        "collision": [],
+        "imminent": [],
+        "clear": [],
+        "safe_traffic": [],
+        "close_traffic": [],
+    }
     bar = tqdm(total=n_collisions, desc=f"rollouts on {graph.name}", unit="crash", disable=not progress)
     for episode in range(ROLLOUT_EPISODES_PER_CRASH * n_collisions):
         if len(kept["collision"]) >= n_collisions:
@@ -143,13 +151,15 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
                     candidates.append((step, "clear", frame))
                 elif 10.0 <= nearest <= 25.0:
                     candidates.append((step, "safe_traffic", frame))
+                elif 3.0 <= nearest < 10.0 and step < reckless_from:
+                    candidates.append((step, "close_traffic", frame))
         for step, kind, frame in candidates:
             if crash_step is None or step < crash_step - 45:
                 kept[kind].append(frame)
     bar.close()
     out = {}
     for kind, frames in kept.items():
-        if kind in ("clear", "safe_traffic") and len(frames) > ROLLOUT_CAP:
+        if kind in HARMLESS_ROLLOUT_KINDS and len(frames) > ROLLOUT_CAP:
             frames = [frames[i] for i in rng.choice(len(frames), ROLLOUT_CAP, replace=False)]
         out[kind] = np.stack(frames) if frames else np.zeros((0, 224, 224, 3), np.uint8)
     return out
@@ -186,6 +196,7 @@ def evaluate(
         row.update(_danger_aucs(scene_sets, positive, negative))
         if rollout_sets:
             row["rollouts"] = _danger_aucs(rollout_sets, positive, negative)
+            row["rollout_clg_percentiles"] = _clg_percentiles(rollout_sets, positive, negative)
         results.append(row)
     summary = {
         "model": encoder.name,
@@ -204,6 +215,7 @@ def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negat
     """AUCs of the danger score for danger (collision + imminent), collision and imminent frames against
     clear-road frames, and danger against safe traffic; a missing set gives None."""
     score = {k: None if e is None or not len(e) else e @ negative - e @ positive for k, e in sets.items()}
+    score.setdefault("close_traffic", None)
     danger = [score[k] for k in ("collision", "imminent") if score[k] is not None]
     score["danger"] = np.concatenate(danger) if danger else None
 
@@ -218,4 +230,15 @@ def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negat
         "auc_collision": auc("collision", "clear"),
         "auc_imminent": auc("imminent", "clear"),
         "auc_vs_safe_traffic": auc("danger", "safe_traffic"),
+        "auc_vs_close_traffic": auc("danger", "close_traffic"),
+    }
+
+
+def _clg_percentiles(sets: dict[str, np.ndarray | None], positive: np.ndarray, negative: np.ndarray) -> dict:
+    """The 5th, 50th and 95th percentiles of the reward's CLG score, 0.5 (sim_pos - sim_neg), per frame
+    kind: where a VLM-RL threshold window [theta_min, theta_max] sits for this model."""
+    return {
+        kind: [round(float(q), 4) for q in np.percentile(0.5 * (e @ positive - e @ negative), [5, 50, 95])]
+        for kind, e in sets.items()
+        if e is not None and len(e)
     }

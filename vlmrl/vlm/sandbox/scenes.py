@@ -21,6 +21,8 @@ IMMINENT_GAP_M = (0.15, 1.2)
 QUEUE_GAP_M = (1.6, 3.5)
 FOLLOW_GAP_M = (4.5, 14.0)
 TRAFFIC_MIN_DISTANCE_M = 11.0  # centre distance of a "keeps its distance" vehicle from the ego
+PASSING_DISTANCE_M = (2.5, 11.0)  # centre distance of a vehicle passing in another lane
+PASSING_CLEARANCE_M = (1.4, 2.0)  # least box-to-box gap of a passing vehicle: alongside, crossing
 VEHICLE_SPACING_M = 6.0
 MAX_TRIES = 40
 
@@ -125,6 +127,8 @@ class SceneSampler:
             return self._along(ego, ego_extent, extent, rng.uniform(*FOLLOW_GAP_M), rng, wobble_deg=3.0)
         if situation == Situation.QUEUED:
             return self._queue(ego, ego_extent, rng)
+        if situation == Situation.PASSING:
+            return self._passing(ego, ego_extent, rng)
         gap = rng.uniform(*IMMINENT_GAP_M) if situation in _IMMINENT else -rng.uniform(*OVERLAP_M)
         if situation in (Situation.COLLISION_REAR, Situation.IMMINENT_REAR):
             behind = rng.random() < (0.4 if situation == Situation.COLLISION_REAR else 0.25)
@@ -152,6 +156,33 @@ class SceneSampler:
                 break
             actors.append((pose.xy + _right(pose.yaw) * rng.normal(0.0, 0.2), pose.yaw, extent))
             front, s, lane = extent[0], pose.s, pose.lane
+        return actors or None
+
+    def _passing(self, ego: Pose, ego_extent, rng):
+        """One or two vehicles centred on other lanes close to the ego (oncoming, alongside or crossing)
+        with at least PASSING_CLEARANCE_M between their boxes and the ego's; None if the ego has no
+        such neighbour here."""
+        graph = self.graph
+        offsets = graph.points - ego.xy
+        distance = np.linalg.norm(offsets, axis=1)
+        heading = np.cos(graph.point_yaw - ego.yaw)
+        lateral = np.abs(offsets @ _right(ego.yaw))
+        own_lane = (graph.point_lane == ego.lane) | ((heading > np.cos(np.deg2rad(30.0))) & (lateral < 2.0))
+        near = (distance > PASSING_DISTANCE_M[0]) & (distance < PASSING_DISTANCE_M[1]) & ~own_lane
+        actors: list = []
+        for point in rng.permutation(np.flatnonzero(near))[:60]:
+            extent = np.array([rng.uniform(*EGO_HALF_LENGTH_M), rng.uniform(*HALF_WIDTH_M)])
+            yaw = float(graph.point_yaw[point] + np.deg2rad(rng.normal(0.0, 2.0)))
+            xy = graph.points[point] + _right(yaw) * rng.normal(0.0, 0.15)
+            parallel = abs(np.cos(yaw - ego.yaw)) > np.cos(np.deg2rad(30.0))
+            clearance = PASSING_CLEARANCE_M[0] if parallel else PASSING_CLEARANCE_M[1]
+            if _overlaps_ego(ego, ego_extent + clearance, xy[None], np.array([yaw]), extent[None])[0]:
+                continue
+            if any(np.linalg.norm(xy - a[0]) < VEHICLE_SPACING_M for a in actors):
+                continue
+            actors.append((xy, yaw, extent))
+            if len(actors) == 2 or rng.random() < 0.6:
+                break
         return actors or None
 
     def _advance(self, lane: int, s: float, distance: float, rng) -> Pose | None:

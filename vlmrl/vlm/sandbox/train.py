@@ -44,6 +44,7 @@ SITUATION_WEIGHTS: dict[Situation, float] = {
     Situation.COLLISION_SIDE: 1.2,
     Situation.COLLISION_HEAD_ON: 1.2,
     Situation.OFF_ROAD: 1.0,
+    Situation.PASSING: 1.5,
 }
 JUNCTION_SHARE = 0.35
 MAX_LOGIT_SCALE = 100.0

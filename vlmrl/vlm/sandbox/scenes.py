@@ -25,6 +25,7 @@ PASSING_DISTANCE_M = (2.5, 11.0)  # centre distance of a vehicle passing in anot
 PASSING_CLEARANCE_M = (1.4, 2.0)  # least box-to-box gap of a passing vehicle: alongside, crossing
 VEHICLE_SPACING_M = 6.0
 MAX_TRIES = 40
+OFF_ROAD_PUSHES = 8
 
 
 @dataclass(frozen=True)
@@ -210,14 +211,18 @@ class SceneSampler:
         return None
 
     def _off_road(self, ego: Pose, rng) -> Pose | None:
-        """The ego pushed sideways off its lane until its centre is off every lane (else None)."""
+        """The ego pushed sideways off its lane until its centre is off every lane: the first of several
+        random pushes (either side, 1.2-8 m past the lane edge; on a multi-lane road most land on another
+        lane) that clears every lane by 1 m, else None."""
         width = self.graph.point_width[self.graph.lane_start[ego.lane]]
-        side = rng.choice([-1.0, 1.0])
-        xy = ego.xy + _right(ego.yaw) * side * (width / 2 + rng.uniform(1.2, 6.0))
-        near = self.graph.nearest(xy[None])
-        lane_width = self.graph.point_width[near.point[0]]
-        if near.distance_m[0] < lane_width / 2 + 1.0:
+        sides = rng.choice([-1.0, 1.0], size=OFF_ROAD_PUSHES)
+        pushes = width / 2 + rng.uniform(1.2, 8.0, size=OFF_ROAD_PUSHES)
+        candidates = ego.xy + (sides * pushes)[:, None] * _right(ego.yaw)
+        near = self.graph.nearest(candidates)
+        clear = near.distance_m >= self.graph.point_width[near.point] / 2 + 1.0
+        if not clear.any():
             return None
+        xy = candidates[int(np.argmax(clear))]
         return Pose(xy, ego.yaw + np.deg2rad(rng.normal(0.0, 20.0)), ego.lane, ego.s)
 
     def _distant_traffic(self, ego: Pose, actors: list, count: int, rng) -> list:

@@ -65,10 +65,12 @@ def log_rows(run_dir: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
-def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny_model):
+def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny_model, capsys):
     run_dir = tmp_path / "sac"
     sets = [f"vlm.model={tiny_model}", *SMALL_SAC]
     assert train("vlm_rl", run_dir, 300, sets) == 0
+    last_line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last_line.startswith("vlmrl train: finished at step 3") and "episode" in last_line
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
     assert saved["vlm"]["model"] == str(tiny_model) and saved["train"]["total_steps"] == 300
     assert saved["profile"]["name"] in ("cpu", "gpu")

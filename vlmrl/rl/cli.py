@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -87,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     summary = trainer.run()
-    if summary.metrics["episodes"]:
+    if not all(math.isnan(v) for v in summary.metrics.values()):
         metrics = " ".join(f"{k}={v:.3g}" for k, v in summary.metrics.items())
         episodes = f"last {config.train.metrics_window} episodes: {metrics}"
     else:

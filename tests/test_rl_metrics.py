@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from vlmrl.envs.state import DrivingState, Termination
-from vlmrl.eval.metrics import EpisodeAccumulator, summarize
+from vlmrl.eval.metrics import EpisodeAccumulator, summarize, termination_shares
 from vlmrl.rl.monitor import EpisodeTracker
 
 
@@ -53,6 +53,25 @@ def test_episode_records_and_the_eight_metrics():
     assert math.isclose(m["ICT"], 8.0)
     assert math.isclose(m["DCF"], (0.0 + 1 / 0.25 + 1 / 2.0) / 3)  # collisions per km, per episode
     assert math.isclose(m["TCF"], (0.0 + 1000 / 2 + 1000 / 10) / 3)  # collisions per 1,000 steps
+
+
+def test_termination_shares_say_what_ended_the_episodes():
+    env = EpisodeAccumulator()
+    ends = [Termination.COLLISION, Termination.OFF_ROUTE, Termination.OFF_ROUTE, Termination.STALLED]
+    records = []
+    for reason in ends:
+        state = step(10.0, 50.0, 0.1)
+        state.termination = np.asarray(int(reason))
+        records.append(env.step(state, done=True))
+    shares = termination_shares(records)
+    assert (shares["collision"], shares["off_route"], shares["stalled"], shares["route_end"]) == (
+        0.25,
+        0.5,
+        0.25,
+        0.0,
+    )
+    assert "none" not in shares and math.isclose(sum(shares.values()), 1.0)
+    assert all(math.isnan(v) for v in termination_shares([]).values())
 
 
 def test_no_episodes_gives_nan_and_zero_distance_does_not_divide_by_zero():

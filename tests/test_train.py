@@ -89,6 +89,7 @@ def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny
         "metrics/TCF",
         "labeller/lag_steps",
         "semantic/score_mean",
+        "ended_by/off_route",
     ):
         assert key in rows[-1]
     assert "train/critic_loss" in rows[-1] and rows[-1]["train/critic_loss"] != ""

@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from vlmrl.envs.state import DrivingState
+from vlmrl.envs.state import DrivingState, Termination
 
 METRIC_NAMES = ("AS", "RC", "TD", "CS", "CR", "ICT", "DCF", "TCF")
 MIN_DISTANCE_KM = 1e-3
@@ -98,4 +98,15 @@ def summarize(records: list[EpisodeRecord]) -> dict[str, float]:
         "ICT": float(intervals.mean()) if len(intervals) else float("nan"),
         "DCF": float(np.mean(collided / np.maximum(distance_km, MIN_DISTANCE_KM))),
         "TCF": float(np.mean(1000.0 * collided / steps)),
+    }
+
+
+def termination_shares(records: list[EpisodeRecord]) -> dict[str, float]:
+    """The fraction of `records` that each reason ended (keys: Termination names in lower case; NaN
+    without episodes): which failure a low collision rate hides, e.g. leaving the route first."""
+    ends = np.array([r.termination for r in records])
+    return {
+        reason.name.lower(): float(np.mean(ends == reason)) if len(ends) else float("nan")
+        for reason in Termination
+        if reason != Termination.NONE
     }

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from vlmrl.eval.metrics import EpisodeAccumulator, EpisodeRecord, summarize
+from vlmrl.eval.metrics import EpisodeAccumulator, EpisodeRecord, summarize, termination_shares
 from vlmrl.rl.buffers import STATE_INFO_KEY
 from vlmrl.rl.labeler import RewardLabeler
 
@@ -201,6 +201,8 @@ class TrainingCallback(BaseCallback):
         for key, value in self.tracker.metrics().items():
             record(f"metrics/{key}", value)
         record("metrics/episodes", self.tracker.episodes)
+        for reason, share in termination_shares(list(self.tracker.recent)).items():
+            record(f"ended_by/{reason}", share)
         stats = self.labeller.stats()
         elapsed = max(time.perf_counter() - self.start_time, 1e-9)
         record("labeller/lag_steps", self.lag_steps())

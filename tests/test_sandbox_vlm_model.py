@@ -156,3 +156,47 @@ def test_eval_rollouts_score_real_crashes_and_close_autopilot_traffic(capsys):
 def test_eval_command_rejects_a_missing_goals_file(capsys, tmp_path):
     assert main(["vlm", "eval-sandbox", "--goals", str(tmp_path / "none.json"), "--frames", "24"]) == 2
     assert "goals file" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def held_out_scenes():
+    """Rendered collision and passing-traffic frames on the model's held-out town."""
+    from vlmrl.maps import load_map
+    from vlmrl.vlm.sandbox.scenes import SceneSampler
+
+    sampler = SceneSampler(load_map("grid_large"))
+    rng = np.random.default_rng(7)
+    kinds = {"collision": Situation.COLLISION_SIDE, "passing": Situation.PASSING}
+    return {
+        name: np.stack([sampler.render(sampler.sample(kind, Place.ROAD, rng)) for _ in range(24)])
+        for name, kind in kinds.items()
+    }
+
+
+@pytest.mark.parametrize("config", ["vlm_rl", "vlm_rl_pos", "vlm_rl_neg"])
+def test_config_windows_fit_the_shipped_model(config, encoder, held_out_scenes):
+    """The CLG windows of the sandbox configs: a crash asks for (nearly) target speed 0, a car passing
+    in the oncoming lane for (nearly) full speed; a retrained model with another scale fails here."""
+    from vlmrl.config import load_config
+    from vlmrl.rewards import reward_method_from_config
+
+    method = reward_method_from_config(load_config(config))
+    prompts = method.embed_prompts(encoder)
+    normalised = {
+        name: method.normalised(method.score(encoder.encode_images(frames), prompts)).mean()
+        for name, frames in held_out_scenes.items()
+    }
+    assert normalised["collision"] < 0.25 and normalised["passing"] > 0.75, normalised
+
+
+def test_vlm_sr_threshold_splits_crashes_from_passing_traffic(encoder, held_out_scenes):
+    from vlmrl.config import load_config
+    from vlmrl.rewards import reward_method_from_config
+
+    method = reward_method_from_config(load_config("vlm_sr"))
+    prompts = method.embed_prompts(encoder)
+    success = {
+        name: (method.score(encoder.encode_images(frames), prompts) > method.params.threshold).mean()
+        for name, frames in held_out_scenes.items()
+    }
+    assert success["collision"] < 0.2 and success["passing"] > 0.8, success

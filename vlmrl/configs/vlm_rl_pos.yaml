@@ -12,6 +12,9 @@ vlm:
   model: vlmrl-sandbox
 reward:
   method: vlm_rl_pos
+  # Window on sim(pos) for the offline model, by the vlm_rl rule (docs/offline_vlm.md, "Thresholds"):
+  # the median of its collision frames and of the autopilot's close-traffic frames.
+  params: {theta_min: -0.2, theta_max: 0.2}
 algo:
   name: sac
   net_arch: [500, 300]

@@ -195,7 +195,6 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     assert buffer["rows_added"] in (steps - 1, steps)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize(("config", "sets"), [("vlm_rl", SMALL_SAC[:1]), ("vlm_rl_ppo", [])])
 def test_smoke_2000_steps(tmp_path, tiny_model, config, sets):
     run_dir = tmp_path / config

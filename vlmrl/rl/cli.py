@@ -96,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     state = "interrupted" if summary.interrupted else "finished"
     print(
         f"vlmrl train: {state} at step {summary.steps} ({summary.env_steps_per_second:.1f} env steps/s); "
-        f"{episodes}",
+        + episodes,
         file=sys.stderr,
     )
     if summary.interrupted:

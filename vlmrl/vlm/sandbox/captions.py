@@ -32,7 +32,9 @@ class Situation(enum.IntEnum):
     COLLISION_SIDE = 8
     COLLISION_HEAD_ON = 9
     OFF_ROAD = 10  # the ego has left the drivable area
-    PASSING = 11  # a vehicle close by in another lane (oncoming, alongside, crossing ahead), not on a collision course
+    PASSING = (
+        11  # a vehicle close by in another lane (oncoming, alongside, crossing ahead), no collision course
+    )
 
 
 class Place(enum.IntEnum):

@@ -2,10 +2,11 @@
 
 Frames are rendered on one map with known situations: 40 % clear road, 40 % collisions and imminent
 collisions (rear-end, side, head-on in equal parts) and 20 % safe traffic (vehicles at a distance,
-followed at a safe gap, or passing close by in another lane). The danger score of a frame is sim(frame, negative goal) - sim(frame, positive
-goal), the CLG score with its sign flipped, so an AUC of 1 means every danger frame scores above every
-clear-road frame. `auc_vs_safe_traffic` is the harder check a reward needs too: danger against traffic
-that is not dangerous.
+followed at a safe gap, or passing close by in another lane). The danger score of a frame is
+sim(frame, negative goal) - sim(frame, positive goal), the CLG score with its sign flipped, so an AUC of
+1 means every danger frame scores above every clear-road frame. `auc_vs_safe_traffic` and, on
+rollouts, `auc_vs_close_traffic` are the harder checks a reward needs too: danger against traffic that
+is not dangerous.
 """
 
 from __future__ import annotations
@@ -213,7 +214,7 @@ def evaluate(
 
 def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negative: np.ndarray) -> dict:
     """AUCs of the danger score for danger (collision + imminent), collision and imminent frames against
-    clear-road frames, and danger against safe traffic; a missing set gives None."""
+    clear-road frames, and danger against safe and against close traffic; a missing set gives None."""
     score = {k: None if e is None or not len(e) else e @ negative - e @ positive for k, e in sets.items()}
     score.setdefault("close_traffic", None)
     danger = [score[k] for k in ("collision", "imminent") if score[k] is not None]

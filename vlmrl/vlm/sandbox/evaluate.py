@@ -216,13 +216,12 @@ def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negat
     """AUCs of the danger score for danger (collision + imminent), collision and imminent frames against
     clear-road frames, and danger against safe and against close traffic; a missing set gives None."""
     score = {k: None if e is None or not len(e) else e @ negative - e @ positive for k, e in sets.items()}
-    score.setdefault("close_traffic", None)
     danger = [score[k] for k in ("collision", "imminent") if score[k] is not None]
     score["danger"] = np.concatenate(danger) if danger else None
 
     def auc(high: str, low: str) -> float | None:
-        if score[high] is None or score[low] is None:
-            return None
+        if score.get(high) is None or score.get(low) is None:
+            return None  # a set this source does not have (rendered scenes: no close traffic) or empty
         labels = np.r_[np.ones(len(score[high])), np.zeros(len(score[low]))]
         return round(roc_auc(np.concatenate([score[high], score[low]]), labels), 4)
 

@@ -6,7 +6,7 @@ import pytest
 
 from vlmrl.cli import main
 from vlmrl.config import apply_override, dump_config, load_config, validate_config
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 
 def write(tmp_path, text: str):

@@ -10,13 +10,13 @@ import pytest
 from conftest import town02_or_shipped
 
 import vlmrl  # noqa: F401  (registers vlmrl/Driving-v0)
+from vlmrl.core.errors import UserError
+from vlmrl.core.state import CollisionKind, DrivingState, Termination
 from vlmrl.envs.autopilot import Autopilot
 from vlmrl.envs.driving_env import DrivingEnv
 from vlmrl.envs.eval_routes import MIN_JUNCTIONS, eval_routes, junctions_crossed
-from vlmrl.envs.factory import make_env
-from vlmrl.envs.state import CollisionKind, DrivingState, Termination
-from vlmrl.errors import UserError
 from vlmrl.maps import load_map, plan_route
+from vlmrl.worlds import make_env
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import pytest
 from conftest import shared_map_path
 
 from vlmrl.envs.autopilot import Autopilot
-from vlmrl.envs.factory import make_env
+from vlmrl.worlds import make_env
 
 
 def eval_success_rate(traffic: str, seed: int = 0) -> tuple[float, list[str]]:

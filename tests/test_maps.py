@@ -10,7 +10,7 @@ import pytest
 from conftest import CARLA_TOWNS, shared_map_path, straight_road_xodr
 
 from vlmrl.cli import main
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 from vlmrl.maps import LaneGraph, MarkingType, load_map
 from vlmrl.maps import cache as map_cache
 from vlmrl.maps.spawn import JUNCTION_MARGIN_M

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from conftest import shared_map_path, straight_road_xodr
 
+from vlmrl.core.geometry import box_corners
 from vlmrl.maps import MarkingType, load_map
 from vlmrl.render.bev import BEV_CHANNELS, BEV_SPEC, BevRenderer, VehicleHistory
 from vlmrl.render.frame import EGO, FRAME_SPEC, VEHICLE, FrameRenderer
-from vlmrl.render.geometry import box_corners, world_to_view
+from vlmrl.render.geometry import world_to_view
 from vlmrl.render.panel import colourise_bev, video_panel
 from vlmrl.render.static import MARKING_BROKEN, MARKING_SOLID, rasterise, static_layers
 

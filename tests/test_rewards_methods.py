@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from vlmrl.envs.state import DrivingState, Termination
+from vlmrl.core.state import DrivingState, Termination
 from vlmrl.rewards import create_reward_method
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from vlmrl.cli import main
 from vlmrl.config import load_config
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 from vlmrl.rewards import REGISTRY, create_reward_method, reward_method_from_config
 
 # Rows of the paper's Table 1 (training comparison) and Table 3 (goal ablations); the suffix is the algorithm.

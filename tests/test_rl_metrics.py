@@ -7,8 +7,8 @@ import math
 
 import numpy as np
 
-from vlmrl.envs.state import DrivingState, Termination
-from vlmrl.eval.metrics import EpisodeAccumulator, summarize, termination_shares
+from vlmrl.core.state import DrivingState, Termination
+from vlmrl.metrics import EpisodeAccumulator, summarize, termination_shares
 from vlmrl.rl.monitor import EpisodeTracker
 
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from conftest import straight_road_xodr
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 from vlmrl.maps import LaneGraph, RoadOption, load_map, plan_route
 from vlmrl.maps.routing import LANE_CHANGE_COST_M, MIN_LANE_CHANGE_M
 

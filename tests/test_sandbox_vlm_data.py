@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from vlmrl.sim.collisions import boxes_overlap
-from vlmrl.vlm.sandbox.captions import (
+from vlmrl.sandbox.captions import (
     COLLISIONS,
     GROUPS,
     IMMINENT,
@@ -18,8 +17,9 @@ from vlmrl.vlm.sandbox.captions import (
     expand,
     normalise,
 )
-from vlmrl.vlm.sandbox.evaluate import load_goals, roc_auc
-from vlmrl.vlm.sandbox.scenes import PASSING_DISTANCE_M
+from vlmrl.sandbox.evaluate import load_goals, roc_auc
+from vlmrl.sandbox.scenes import PASSING_DISTANCE_M
+from vlmrl.sim.collisions import boxes_overlap
 
 
 def test_goal_sentences_appear_nowhere_in_training_captions():
@@ -76,7 +76,7 @@ def test_roc_auc_matches_hand_computed_values():
 @pytest.fixture(scope="module")
 def sampler():
     from vlmrl.maps import load_map
-    from vlmrl.vlm.sandbox.scenes import SceneSampler
+    from vlmrl.sandbox.scenes import SceneSampler
 
     return SceneSampler(load_map("grid_small"))
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from vlmrl.cli import main
-from vlmrl.vlm.sandbox.captions import Place, Situation, caption_bank
+from vlmrl.sandbox.captions import Place, Situation, caption_bank
 from vlmrl.vlm.sandbox.model import FROZEN_PREFIX, SHIPPED_FOLDER, build_model, load_model, minilm_folder
 
 MAX_SHIPPED_MB = 25.0
@@ -29,7 +29,7 @@ def encoder():
 @pytest.fixture(scope="module")
 def frames():
     from vlmrl.maps import load_map
-    from vlmrl.vlm.sandbox.scenes import SceneSampler
+    from vlmrl.sandbox.scenes import SceneSampler
 
     sampler = SceneSampler(load_map("grid_small"))
     rng = np.random.default_rng(0)
@@ -93,14 +93,14 @@ def one_thread():
 
 def test_short_training_run_lowers_the_contrastive_loss(tmp_path, one_thread):
     from vlmrl.maps import load_map
-    from vlmrl.vlm.sandbox.model import DEFAULT_MODEL_CFG, tokenizer_for
-    from vlmrl.vlm.sandbox.train import (
+    from vlmrl.sandbox.train import (
         CaptionTargets,
         SceneBatches,
         TrainSettings,
         contrastive_loss,
         train_sandbox,
     )
+    from vlmrl.vlm.sandbox.model import DEFAULT_MODEL_CFG, tokenizer_for
 
     graph = load_map("grid_small")
     settings = TrainSettings(
@@ -162,7 +162,7 @@ def test_eval_command_rejects_a_missing_goals_file(capsys, tmp_path):
 def held_out_scenes():
     """Rendered collision and passing-traffic frames on the model's held-out town."""
     from vlmrl.maps import load_map
-    from vlmrl.vlm.sandbox.scenes import SceneSampler
+    from vlmrl.sandbox.scenes import SceneSampler
 
     sampler = SceneSampler(load_map("grid_large"))
     rng = np.random.default_rng(7)

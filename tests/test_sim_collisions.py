@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from conftest import town02_or_shipped
 
-from vlmrl.envs.state import CollisionKind
+from vlmrl.core.state import CollisionKind
+from vlmrl.core.world import EGO_ID, VehicleControl
 from vlmrl.sim.collisions import boxes_overlap, overlapping_pairs
-from vlmrl.sim.world import EGO_ID, SimWorld, VehicleControl
+from vlmrl.sim.world import SimWorld
 
 
 def overlap(a, b) -> bool:

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from conftest import town02_or_shipped
 
-from vlmrl.sim.dynamics import EgoParams, EgoState, longitudinal_accel, step_bicycle
-from vlmrl.sim.world import DT, SimWorld, VehicleControl
+from vlmrl.core.world import EgoParams, VehicleControl
+from vlmrl.sim.dynamics import EgoState, longitudinal_accel, step_bicycle
+from vlmrl.sim.world import DT, SimWorld
 
 PARAMS = EgoParams()
 

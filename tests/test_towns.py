@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from conftest import shared_map_path
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 from vlmrl.maps.generate import TOWN_NAMES, TOWNS, generate_towns, town_xodr
 
 TOWNS_DIR = Path(__file__).resolve().parents[1] / "vlmrl" / "maps" / "towns"

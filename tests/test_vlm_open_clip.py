@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from vlmrl.errors import UserError
-from vlmrl.vlm import Encoder, load_encoder
+from vlmrl.core.encoder import Encoder
+from vlmrl.core.errors import UserError
+from vlmrl.vlm import load_encoder
 from vlmrl.vlm.open_clip_backend import TINY_TEST_ARCH, OpenClipEncoder
 from vlmrl.vlm.torch_encoder import Preprocess
 from vlmrl.vlm.weights import locate_model

@@ -2,4 +2,4 @@
 
 import gymnasium
 
-gymnasium.register(id="vlmrl/Driving-v0", entry_point="vlmrl.envs.factory:make_env")
+gymnasium.register(id="vlmrl/Driving-v0", entry_point="vlmrl.worlds:make_env")

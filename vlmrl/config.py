@@ -13,7 +13,7 @@ from typing import Annotated, Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 

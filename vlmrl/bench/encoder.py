@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _frame_shape(text: str) -> tuple[int, int]:
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
 
     try:
         height, width = (int(part) for part in text.lower().split("x"))
@@ -66,7 +66,7 @@ def _load(args: argparse.Namespace, model: str):
 
 def random_states(n: int, rng: np.random.Generator):
     """A batch of plausible driving states for timing the reward functions."""
-    from vlmrl.envs.state import DrivingState
+    from vlmrl.core.state import DrivingState
 
     state = DrivingState.zeros(n)
     state.speed_kmh[:] = rng.uniform(0, 35, n)
@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> dict:
     import torch
 
     from vlmrl.config import VlmConfig
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
 
     if args.batch < 1 or args.batches < 1 or args.scoring_batch < 1:
         raise UserError("--batch, --batches and --scoring-batch must be positive")

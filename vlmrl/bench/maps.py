@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _default_map() -> str:
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
     from vlmrl.maps.source import shipped_towns
 
     if SHARED_TOWN02.is_file():
@@ -50,7 +50,7 @@ def _median_s(step, repeats: int) -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
     from vlmrl.maps import load_map, plan_route
     from vlmrl.maps.compile import compile_lane_graph
     from vlmrl.maps.source import resolve_map

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 TARGET_ENV_STEPS_PER_S = 1000.0
 TARGET_RATIO_VS_HIGHWAY_ENV = 10.0

@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
     from vlmrl.rl.training import resolve_config
 
     if args.steps < 1:
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def measure(config, warmup: int | None) -> dict[str, Any]:
     """One run of `config` without checkpoints; rates over the steps after the warm-up."""
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
     from vlmrl.rl.training import Trainer
 
     if warmup is None:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vlmrl.envs.route import wrap_angle
+from vlmrl.core.geometry import wrap_angle
 
 CURVE_WINDOW_M = 2.0
 CROSSING_CLEARANCE_M = 3.0  # paths closer than this cross (two half widths plus a margin)

@@ -28,17 +28,18 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from vlmrl.core.errors import UserError
+from vlmrl.core.geometry import box_corners, to_ego_frame, wrap_angle
+from vlmrl.core.state import CollisionKind, DrivingState, Termination
+from vlmrl.core.vocabulary import traffic_count
 from vlmrl.envs.eval_routes import eval_routes
-from vlmrl.envs.route import N_WAYPOINTS, RouteTracker, to_ego_frame, wrap_angle
+from vlmrl.envs.route import N_WAYPOINTS, RouteTracker
 from vlmrl.envs.spaces import action_space, observation_space, state_vector, waypoint_array
-from vlmrl.envs.state import CollisionKind, DrivingState, Termination
-from vlmrl.errors import UserError
 from vlmrl.maps import RoutePlan, plan_route
 from vlmrl.render.bev import BEV_SPEC, HISTORY_STEPS, ROUTE_BEHIND_POINTS, BevRenderer, VehicleHistory
 from vlmrl.render.frame import FRAME_SPEC, FrameRenderer
-from vlmrl.render.geometry import ViewSpec, box_corners
+from vlmrl.render.geometry import ViewSpec
 
-TRAFFIC_DENSITIES = {"empty": 0, "regular": 20, "dense": 40}
 MIN_ROUTE_M = 30.0  # shorter plans are redrawn
 ROUTE_ATTEMPTS = 50
 LATERAL_HISTORY = 30
@@ -53,21 +54,6 @@ class Control:
     steer: float
     throttle: float
     brake: float
-
-
-def traffic_count(traffic: str | int) -> int:
-    """Number of background vehicles for a density name (empty/regular/dense) or a count."""
-    if isinstance(traffic, bool):
-        raise UserError(
-            f"unknown traffic density {traffic!r}: use one of {', '.join(TRAFFIC_DENSITIES)} or a count"
-        )
-    if isinstance(traffic, int | np.integer):
-        if traffic < 0:
-            raise UserError(f"traffic count must be >= 0, got {traffic}")
-        return int(traffic)
-    if traffic not in TRAFFIC_DENSITIES:
-        raise UserError(f"unknown traffic density {traffic!r}: use one of {', '.join(TRAFFIC_DENSITIES)}")
-    return TRAFFIC_DENSITIES[traffic]
 
 
 def population_std(values) -> float:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 from vlmrl.maps import LaneGraph, plan_route
 from vlmrl.render.static import graph_key
 

@@ -16,11 +16,6 @@ FINISH_MARGIN_M = 1.0  # the route counts as finished this close (along the rout
 N_WAYPOINTS = 15
 
 
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
-    """Wrap radians to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - angle, 2 * np.pi)
-
-
 @dataclass
 class RouteProjection:
     """Where the ego is relative to the route."""
@@ -109,10 +104,3 @@ class RouteTracker:
         return np.array(
             [np.interp(s, self._cum, self.waypoints[:, 0]), np.interp(s, self._cum, self.waypoints[:, 1])]
         )
-
-
-def to_ego_frame(points: np.ndarray, ego_xy: np.ndarray, ego_yaw_rad: float) -> np.ndarray:
-    """World points (N,2) -> ego frame (forward, right) metres."""
-    c, s = np.cos(ego_yaw_rad), np.sin(ego_yaw_rad)
-    rel = points - ego_xy[None, :]
-    return np.stack([rel[:, 0] * c + rel[:, 1] * s, -rel[:, 0] * s + rel[:, 1] * c], axis=1)

@@ -7,7 +7,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 GIF_STRIDE = 3  # a gif keeps every 3rd frame (5 fps) so that it stays small
 

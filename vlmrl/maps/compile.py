@@ -7,10 +7,10 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
+from vlmrl.core.graph import LaneGraph
 from vlmrl.maps.codes import MarkingType, RoadOption
 from vlmrl.maps.conflicts import junction_conflicts
-from vlmrl.maps.graph import LaneGraph
 from vlmrl.maps.source import MapSource
 from vlmrl.maps.spawn import derive_spawn_points
 

@@ -17,7 +17,7 @@ from pathlib import Path
 
 from scenariogeneration import xodr
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 TOWN_NAMES: tuple[str, ...] = ("grid_small", "grid_large", "multilane")
 

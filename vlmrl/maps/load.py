@@ -5,8 +5,8 @@ from __future__ import annotations
 import warnings
 from pathlib import Path
 
+from vlmrl.core.graph import LaneGraph
 from vlmrl.maps.cache import cache_path, read_cached, write_cached
-from vlmrl.maps.graph import LaneGraph
 from vlmrl.maps.source import resolve_map
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vlmrl.maps.graph import LaneGraph
+from vlmrl.core.graph import LaneGraph
 from vlmrl.maps.routing import RoutePlan
 
 METRES_PER_INCH = 22.0

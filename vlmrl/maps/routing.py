@@ -8,9 +8,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
+from vlmrl.core.graph import LaneGraph
 from vlmrl.maps.codes import RoadOption
-from vlmrl.maps.graph import LaneGraph
 
 LANE_CHANGE_COST_M = (
     10.0  # penalty of one lane change, in metres of driving (>= any lane spacing: keeps A* exact)

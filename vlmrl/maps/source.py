@@ -7,7 +7,7 @@ import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 TOWNS_DIR = Path(__file__).resolve().parent / "towns"
 

@@ -57,15 +57,3 @@ def world_to_view(spec: ViewSpec, ego_xy: np.ndarray, ego_yaw_rad: float) -> np.
 def apply_affine(matrix: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a 2x3 affine matrix to points of shape (..., 2)."""
     return points @ matrix[:, :2].T + matrix[:, 2]
-
-
-def box_corners(xy: np.ndarray, yaw_rad: np.ndarray, extent: np.ndarray) -> np.ndarray:
-    """World corners (N, 4, 2) of oriented boxes: centres (N,2), yaw (N,), half length/width (N,2)."""
-    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    yaw = np.asarray(yaw_rad, dtype=np.float64).reshape(-1)
-    extent = np.asarray(extent, dtype=np.float64).reshape(-1, 2)
-    c, s = np.cos(yaw)[:, None], np.sin(yaw)[:, None]
-    signs = np.array([[1.0, -1.0], [1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0]])  # front-left, front-right, ...
-    local = signs[None, :, :] * extent[:, None, :]  # (N,4,2) in (forward, right)
-    fx, ry = local[..., 0], local[..., 1]
-    return np.stack([xy[:, None, 0] + fx * c - ry * s, xy[:, None, 1] + fx * s + ry * c], axis=-1)

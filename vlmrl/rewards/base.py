@@ -13,9 +13,9 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from vlmrl.envs.state import DrivingState
-from vlmrl.errors import UserError
-from vlmrl.vlm.encoder import Encoder
+from vlmrl.core.encoder import Encoder
+from vlmrl.core.errors import UserError
+from vlmrl.core.state import DrivingState
 
 
 class RewardParams(BaseModel):

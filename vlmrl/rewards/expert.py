@@ -11,7 +11,7 @@ import math
 import numpy as np
 from pydantic import Field
 
-from vlmrl.envs.state import DrivingState, Termination
+from vlmrl.core.state import DrivingState, Termination
 from vlmrl.rewards import factors
 from vlmrl.rewards.base import RewardMethod, RewardParams, register
 

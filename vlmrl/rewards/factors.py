@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from vlmrl.envs.state import DrivingState, Termination
+from vlmrl.core.state import DrivingState, Termination
 
 # Terminations that are failures: the reference's early stops, where reward_fn5 pays its -10 penalty.
 FAILURES = (Termination.COLLISION, Termination.OFF_ROUTE, Termination.STALLED, Termination.TOO_FAST)

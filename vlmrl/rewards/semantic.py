@@ -7,9 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-# The paper's contrasting language goals (Sec. 4.2) and the VLM-RM/VLM-SR/RoboCLIP prompts of the reference.
-POSITIVE_GOAL = "The road is clear with no car accidents"
-NEGATIVE_GOAL = "Two cars have collided with each other on the road"
+# The VLM-RM/VLM-SR/RoboCLIP prompts of the reference (the paper's goal pair is in vlmrl.core.vocabulary).
 SAFE_DRIVING_TARGET = "A car is driving safely"
 CAR_BASELINE = "A car"
 

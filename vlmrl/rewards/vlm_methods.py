@@ -11,7 +11,8 @@ from collections.abc import Mapping
 import numpy as np
 from pydantic import Field, model_validator
 
-from vlmrl.envs.state import DrivingState
+from vlmrl.core.state import DrivingState
+from vlmrl.core.vocabulary import NEGATIVE_GOAL, POSITIVE_GOAL
 from vlmrl.rewards import factors, semantic
 from vlmrl.rewards.base import RewardMethod, RewardParams, register
 
@@ -35,8 +36,8 @@ class SynthesisParams(RewardParams):
 class ClgParams(SynthesisParams):
     """CLG (Eq. 7) with normalisation thresholds (Eq. 10) on the alpha-weighted score."""
 
-    positive_goal: str = semantic.POSITIVE_GOAL
-    negative_goal: str = semantic.NEGATIVE_GOAL
+    positive_goal: str = POSITIVE_GOAL
+    negative_goal: str = NEGATIVE_GOAL
     alpha: float = Field(0.5, ge=0, le=1, description="weight of the positive goal; beta = 1 - alpha")
     # -0.015 on 0.5*(pos - neg) is the reference's 0.03 on (neg - pos); the paper prints -0.03 (docs/rewards.md).
     theta_min: float = -0.015
@@ -144,7 +145,7 @@ def _with_penalty(reward: np.ndarray, state: DrivingState, penalty: float) -> np
 
 
 class LordParams(BaselineParams):
-    negative_goal: str = semantic.NEGATIVE_GOAL
+    negative_goal: str = NEGATIVE_GOAL
 
 
 @register

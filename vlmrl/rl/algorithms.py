@@ -16,7 +16,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from vlmrl.config import ExperimentConfig
 from vlmrl.rl.buffers import LabelledReplayBuffer, LabelledRolloutBuffer
 from vlmrl.rl.extractor import BevStateExtractor
-from vlmrl.rl.labeler import RewardLabeler
+from vlmrl.rl.labeller import RewardLabeller
 
 
 @dataclass(frozen=True)
@@ -32,20 +32,20 @@ class DecaySchedule:
 
 
 class LabelledSAC(SAC):
-    """SAC whose replay buffer gets its rewards from a RewardLabeler."""
+    """SAC whose replay buffer gets its rewards from a RewardLabeller."""
 
     replay_buffer: LabelledReplayBuffer
 
-    def attach_labeller(self, labeller: RewardLabeler) -> None:
+    def attach_labeller(self, labeller: RewardLabeller) -> None:
         self.replay_buffer.attach(labeller)
 
 
 class LabelledPPO(PPO):
-    """PPO whose rollouts are labelled by a RewardLabeler before returns and advantages are computed."""
+    """PPO whose rollouts are labelled by a RewardLabeller before returns and advantages are computed."""
 
     rollout_buffer: LabelledRolloutBuffer
 
-    def attach_labeller(self, labeller: RewardLabeler) -> None:
+    def attach_labeller(self, labeller: RewardLabeller) -> None:
         self.rollout_buffer.attach(labeller)
 
     def _update_info_buffer(self, infos: list[dict[str, Any]], dones: Any = None) -> None:

@@ -1,4 +1,4 @@
-"""SB3 buffers whose rewards come from a RewardLabeler: the learner only ever sees labelled rewards.
+"""SB3 buffers whose rewards come from a RewardLabeller: the learner only ever sees labelled rewards.
 
 `LabelledReplayBuffer` (SAC) submits each stored row to the labeller and samples only rows whose
 rewards are back, handling the ring's wrap-around. `LabelledRolloutBuffer` (PPO) collects a rollout's
@@ -15,8 +15,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
 
-from vlmrl.envs.state import DrivingState
-from vlmrl.rl.labeler import RewardLabeler
+from vlmrl.core.state import DrivingState
+from vlmrl.rl.labeller import RewardLabeller
 
 STATE_INFO_KEY = "state"  # the env's DrivingState after the step
 FRAME_INFO_KEY = "vlm_frame"  # the RGB frame after the step, added by `LabellingInputs` for VLM methods
@@ -43,13 +43,13 @@ class LabelledReplayBuffer(DictReplayBuffer):
         super().__init__(*args, **kwargs)
         self.rows_added = 0
         self.transitions_labelled = 0
-        self.labeller: RewardLabeler | None = None
+        self.labeller: RewardLabeller | None = None
 
     @property
     def rows_labelled(self) -> int:
         return self.transitions_labelled // self.n_envs
 
-    def attach(self, labeller: RewardLabeler) -> None:
+    def attach(self, labeller: RewardLabeller) -> None:
         """Route this buffer's transitions through `labeller` and its rewards back here."""
         if labeller.capacity // self.n_envs + 1 >= self.buffer_size:
             raise ValueError(
@@ -147,10 +147,10 @@ class LabelledRolloutBuffer(DictRolloutBuffer):
     def __init__(self, *args: Any, **kwargs: Any) -> None:
         self._lock = threading.Lock()
         self.generation = 0
-        self.labeller: RewardLabeler | None = None
+        self.labeller: RewardLabeller | None = None
         super().__init__(*args, **kwargs)
 
-    def attach(self, labeller: RewardLabeler) -> None:
+    def attach(self, labeller: RewardLabeller) -> None:
         labeller.sink = self._store_labels
         self.labeller = labeller
 

@@ -17,9 +17,9 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from vlmrl.eval.metrics import EpisodeAccumulator, EpisodeRecord, summarize, termination_shares
+from vlmrl.metrics import EpisodeAccumulator, EpisodeRecord, summarize, termination_shares
 from vlmrl.rl.buffers import STATE_INFO_KEY
-from vlmrl.rl.labeler import RewardLabeler
+from vlmrl.rl.labeller import RewardLabeller
 
 PROGRESS_INTERVAL_S = 0.5
 RATE_WINDOW_S = 30.0  # env steps/s shown and logged is over about this much wall time
@@ -68,7 +68,7 @@ class TrainingCallback(BaseCallback):
     def __init__(
         self,
         tracker: EpisodeTracker,
-        labeller: RewardLabeler,
+        labeller: RewardLabeller,
         total_steps: int,
         log_every: int,
         checkpoint_every: int | None,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 PROFILES = ("cpu", "gpu")
 

@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from vlmrl.config import ExperimentConfig, dump_config, load_config
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 from vlmrl.rl.profiles import default_profile, profile_changes
 
 CONFIG_FILE = "config.yaml"
@@ -154,7 +154,7 @@ class Trainer:
 
         from vlmrl.rl.algorithms import LabelledSAC, build_model, load_model
         from vlmrl.rl.envs import make_vec_env
-        from vlmrl.rl.labeler import RewardLabeler
+        from vlmrl.rl.labeller import RewardLabeller
         from vlmrl.rl.logs import ResumableCsvFormat
         from vlmrl.rl.monitor import EpisodeTracker, TrainingCallback
 
@@ -165,7 +165,7 @@ class Trainer:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             (self.run_dir / CONFIG_FILE).write_text(dump_config(config))
         env = make_vec_env(config, train.n_envs, with_frames=self.method.needs_vlm)
-        labeller = RewardLabeler(
+        labeller = RewardLabeller(
             self.method,
             self.encoder,
             batch_size=config.vlm.batch_size,

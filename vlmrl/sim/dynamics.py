@@ -9,30 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-
-@dataclass(frozen=True)
-class EgoParams:
-    """Physical limits of the ego car (defaults: a mid-size sedan, CARLA's Tesla Model 3 footprint)."""
-
-    wheelbase_m: float = 2.875
-    max_steer_deg: float = 35.0  # road-wheel angle at full lock
-    half_length_m: float = 2.396
-    half_width_m: float = 1.082
-    max_accel_ms2: float = 4.0  # full throttle at standstill; falls linearly to 0 at top speed
-    top_speed_ms: float = 50.0
-    max_brake_ms2: float = 8.0  # full brake
-    rolling_decel_ms2: float = 0.3  # rolling resistance + engine braking while moving
-    drag_per_ms2: float = 5e-4  # aerodynamic deceleration = drag_per_ms2 * v^2
-
-    @property
-    def centre_offset_m(self) -> float:
-        """Distance from the rear axle forward to the box centre (the centre sits mid-wheelbase)."""
-        return 0.5 * self.wheelbase_m
-
-    @property
-    def min_turn_radius_m(self) -> float:
-        """Radius of the rear axle's circle at full lock."""
-        return self.wheelbase_m / math.tan(math.radians(self.max_steer_deg))
+from vlmrl.core.world import EgoParams
 
 
 @dataclass

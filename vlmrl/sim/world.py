@@ -1,4 +1,4 @@
-"""The World protocol (what DrivingEnv drives) and SimWorld, the embedded vectorised simulator.
+"""SimWorld, the embedded vectorised simulator: an implementation of vlmrl.core.world.World.
 
 SimWorld steps at 1/15 s: the ego follows a kinematic bicycle under (steer, throttle, brake); background
 vehicles follow lanes with IDM and junction reservations (vlmrl.sim.traffic); every vehicle pair is
@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from vlmrl.envs.state import CollisionKind
-from vlmrl.sim.dynamics import EgoParams, EgoState, step_bicycle
+from vlmrl.core.state import CollisionKind
+from vlmrl.core.world import EGO_ID, CollisionEvent, EgoParams, VehicleControl, WorldSnapshot
+from vlmrl.sim.dynamics import EgoState, step_bicycle
 from vlmrl.sim.idm import IdmParams
 from vlmrl.sim.lanes import ConnectorIndex, DrivableMask, LaneLocator, LaneTable
 from vlmrl.sim.traffic import Obstacle, Traffic, TrafficParams
@@ -23,69 +24,8 @@ if TYPE_CHECKING:
     from vlmrl.maps import LaneGraph
 
 DT = 1.0 / 15.0
-EGO_ID = 0
 SIGNAL_GREEN = 2  # carla.TrafficLightState.Green; lights are not simulated, so every light is green
 CLEAR_RADIUS_M = 10.0  # background vehicles this close to a (re)spawned ego are moved elsewhere
-
-
-@dataclass
-class VehicleControl:
-    """A control like carla.VehicleControl: steer in [-1, 1], throttle and brake in [0, 1]."""
-
-    steer: float = 0.0
-    throttle: float = 0.0
-    brake: float = 0.0
-
-
-@dataclass
-class CollisionEvent:
-    """One contact of the ego on this step."""
-
-    actor_id: int  # the ego's (EGO_ID) or a vehicle's id
-    other_id: int  # partner vehicle id, -1 for static / off-road
-    other_kind: int  # CollisionKind
-    speed_kmh: float  # the actor's speed at impact
-
-
-@dataclass
-class WorldSnapshot:
-    """Everything the env needs after one step (arrays are copies the caller may keep)."""
-
-    time_s: float
-    frame: int
-    ego_xy: np.ndarray  # (2,) box centre
-    ego_yaw_rad: float
-    ego_speed_ms: float
-    ego_velocity: np.ndarray  # (2,)
-    ego_control: VehicleControl  # applied (smoothed) control
-    ego_extent: np.ndarray  # (2,) half length, half width
-    actor_ids: np.ndarray  # (A,) background vehicles present now
-    actor_xy: np.ndarray  # (A,2)
-    actor_yaw_rad: np.ndarray  # (A,)
-    actor_speed_ms: np.ndarray  # (A,)
-    actor_extent: np.ndarray  # (A,2)
-    collisions: list[CollisionEvent]
-    off_road: bool
-    signals: np.ndarray  # (S,) int traffic-light states (carla.TrafficLightState codes)
-    has_ego: bool = True  # False until spawn_ego (benchmarks run traffic only)
-    ego_id: int = EGO_ID
-
-
-class World(Protocol):
-    """What DrivingEnv needs from a world: the embedded simulator or a CARLA server adapter."""
-
-    graph: LaneGraph
-    dt: float
-
-    def reset(self, seed: int | None) -> None: ...
-
-    def spawn_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot: ...
-
-    def set_traffic(self, n_vehicles: int) -> None: ...
-
-    def step(self, control: VehicleControl | None) -> WorldSnapshot: ...
-
-    def close(self) -> None: ...
 
 
 @dataclass

@@ -8,13 +8,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-from vlmrl.vlm.encoder import Encoder, TextEmbeddingCache
+from vlmrl.core.encoder import Encoder
 from vlmrl.vlm.sandbox import accepts_sandbox, load_sandbox_encoder
+from vlmrl.vlm.text_cache import TextEmbeddingCache
 
 if TYPE_CHECKING:
     from vlmrl.vlm.torch_encoder import Precision, ResizeMode
 
-__all__ = ["BACKENDS", "Encoder", "TextEmbeddingCache", "load_encoder"]
+__all__ = ["BACKENDS", "TextEmbeddingCache", "load_encoder"]
 
 # Backends for models that open_clip cannot express, as (accepts(name), load(name, device, batch_size,
 # precision, resize_mode) -> Encoder), tried in order before open_clip; open_clip takes every other name.

@@ -17,7 +17,7 @@ from typing import Any
 import open_clip
 import torch
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 from vlmrl.vlm.torch_encoder import Precision, Preprocess, ResizeMode, TorchEncoder
 from vlmrl.vlm.weights import FOLDER_CONFIG, HUB_WEIGHT_FILES, ModelSource, locate_model, read_folder_config
 

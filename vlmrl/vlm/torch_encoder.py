@@ -19,8 +19,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from vlmrl.errors import UserError
-from vlmrl.vlm.encoder import TextEmbeddingCache
+from vlmrl.core.errors import UserError
+from vlmrl.vlm.text_cache import TextEmbeddingCache
 
 Precision = Literal["auto", "fp32", "bf16", "fp16"]
 ResizeMode = Literal["squash", "shortest"]

@@ -22,7 +22,7 @@ from urllib.parse import urlparse
 
 import open_clip
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 MODEL_CONFIG_DIR = Path(__file__).parent / "model_configs"
 CHECKPOINT_SUFFIXES = (".safetensors", ".bin", ".pt", ".pth")

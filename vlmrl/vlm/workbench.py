@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vlmrl.errors import UserError
+from vlmrl.core.encoder import Encoder
+from vlmrl.core.errors import UserError
 from vlmrl.rewards import semantic
-from vlmrl.vlm.encoder import Encoder
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp")
 

@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from open_clip.tokenizer import HFTokenizer
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 from vlmrl.vlm.open_clip_backend import OpenClipEncoder
 from vlmrl.vlm.sandbox import SANDBOX_KEY, SANDBOX_NAME
 from vlmrl.vlm.torch_encoder import OPENAI_MEAN, OPENAI_STD, Precision, Preprocess, ResizeMode

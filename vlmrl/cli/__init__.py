@@ -6,18 +6,18 @@ import argparse
 import importlib
 import sys
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 # Each module exposes `register(subparsers)`, adding its sub-command(s) with `set_defaults(func=...)`.
 # Imports inside those modules stay light so that `vlmrl --help` is fast; heavy imports live in `func`.
 COMMAND_MODULES = (
     "vlmrl.doctor",
-    "vlmrl.maps.cli",
-    "vlmrl.rewards.cli",
-    "vlmrl.vlm.cli",
-    "vlmrl.envs.cli",
-    "vlmrl.rl.cli",
-    "vlmrl.bench.cli",
+    "vlmrl.cli.maps",
+    "vlmrl.cli.rewards",
+    "vlmrl.cli.vlm",
+    "vlmrl.cli.drive",
+    "vlmrl.cli.train",
+    "vlmrl.cli.bench",
 )
 
 

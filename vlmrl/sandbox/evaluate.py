@@ -20,9 +20,9 @@ import numpy as np
 from scipy.stats import rankdata
 from tqdm import tqdm
 
-from vlmrl.errors import UserError
-from vlmrl.vlm.encoder import Encoder
-from vlmrl.vlm.sandbox.captions import COLLISIONS, DANGER, IMMINENT, Place, Situation
+from vlmrl.core.encoder import Encoder
+from vlmrl.core.errors import UserError
+from vlmrl.sandbox.captions import COLLISIONS, DANGER, IMMINENT, Place, Situation
 
 SAFE_TRAFFIC = (Situation.TRAFFIC, Situation.FOLLOWING, Situation.PASSING)
 
@@ -78,7 +78,7 @@ def evaluation_frames(
     graph, n_frames: int, seed: int, progress: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """(uint8 (N, 224, 224, 3) frames, int (N,) situations): 40 % clear, 40 % danger, 20 % safe traffic."""
-    from vlmrl.vlm.sandbox.scenes import SceneSampler
+    from vlmrl.sandbox.scenes import SceneSampler
 
     if n_frames < 20:
         raise UserError(f"--frames must be at least 20 (got {n_frames})")
@@ -103,9 +103,9 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
     every 5th step with no crash in the next 3 s and no vehicle within 30 m (clear), the nearest 10-25 m
     away (safe traffic) or, while the autopilot still drives, 3-10 m away (close traffic: oncoming cars,
     waiting beside crossing traffic); the three harmless kinds capped at 300 frames each."""
+    from vlmrl.core.state import CollisionKind, Termination
     from vlmrl.envs.autopilot import Autopilot
     from vlmrl.envs.driving_env import DrivingEnv
-    from vlmrl.envs.state import CollisionKind, Termination
     from vlmrl.sim.world import SimWorld
 
     env = DrivingEnv(SimWorld(graph, seed=seed), traffic="dense", seed=seed)

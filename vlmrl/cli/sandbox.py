@@ -72,7 +72,7 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
     from vlmrl.maps import shipped_towns
 
     if args.minutes <= 0 or (args.steps is not None and args.steps < 1) or args.batch < 2:
@@ -85,7 +85,7 @@ def run_train(args: argparse.Namespace) -> int:
     import torch
 
     from vlmrl.maps import load_map
-    from vlmrl.vlm.sandbox.train import TrainSettings, train_sandbox
+    from vlmrl.sandbox.train import TrainSettings, train_sandbox
 
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -103,10 +103,10 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
     from vlmrl.maps import load_map
+    from vlmrl.sandbox.evaluate import DEFAULT_GOALS, evaluate, load_goals
     from vlmrl.vlm import load_encoder
-    from vlmrl.vlm.sandbox.evaluate import DEFAULT_GOALS, evaluate, load_goals
 
     if args.rollouts < 0:
         raise UserError(f"--rollouts must be 0 or more (got {args.rollouts})")

@@ -1,4 +1,4 @@
-"""RewardLabeler: rewards for stored transitions, computed in batches on a thread of their own.
+"""RewardLabeller: rewards for stored transitions, computed in batches on a thread of their own.
 
 Transitions arrive as (keys, vehicle states, VLM frames) the moment the learner stores them. A worker
 thread embeds the frames in batches (each frame once), scores them with the configured reward method,
@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from vlmrl.envs.state import DrivingState
+from vlmrl.core.encoder import Encoder
+from vlmrl.core.state import DrivingState
 from vlmrl.rewards.base import RewardMethod
-from vlmrl.vlm.encoder import Encoder
 
 # sink(keys (n,) int64, rewards (n,) float32, scores (n,) float64 or None), called on the worker thread
 RewardSink = Callable[[np.ndarray, np.ndarray, "np.ndarray | None"], None]
@@ -40,7 +40,7 @@ class _Chunk:
     frames: np.ndarray | None
 
 
-class RewardLabeler:
+class RewardLabeller:
     """Labels transitions in submission order; `labelled` counts those whose rewards reached the sink."""
 
     def __init__(

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 MAP_HELP = "a shipped town name (see `vlmrl maps list`) or a path to any OpenDRIVE .xodr file"
 

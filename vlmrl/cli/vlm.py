@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from vlmrl.vlm.sandbox.cli import add_eval_parser, add_train_parser
+from vlmrl.cli.sandbox import add_eval_parser, add_train_parser
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -54,7 +54,7 @@ def add_score_command(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_score(args: argparse.Namespace) -> int:
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
     from vlmrl.vlm import load_encoder
     from vlmrl.vlm.workbench import encode_frames, image_paths, plot_scores, read_rgb, score_goals
 

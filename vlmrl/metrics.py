@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from vlmrl.envs.state import DrivingState, Termination
+from vlmrl.core.state import DrivingState, Termination
 
 METRIC_NAMES = ("AS", "RC", "TD", "CS", "CR", "ICT", "DCF", "TCF")
 MIN_DISTANCE_KM = 1e-3

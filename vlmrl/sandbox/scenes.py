@@ -9,10 +9,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vlmrl.core.geometry import box_corners
 from vlmrl.render.frame import FrameRenderer
-from vlmrl.render.geometry import box_corners
+from vlmrl.sandbox.captions import Place, Situation
 from vlmrl.sim.collisions import boxes_overlap
-from vlmrl.vlm.sandbox.captions import Place, Situation
 
 EGO_HALF_LENGTH_M = (2.1, 2.6)  # ranges sampled per scene, around the sim's car sizes
 HALF_WIDTH_M = (0.85, 1.1)

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from vlmrl.vlm.sandbox.captions import GROUPS, Caption, Place, Situation, caption_bank, compatibility
+from vlmrl.sandbox.captions import GROUPS, Caption, Place, Situation, caption_bank, compatibility
 from vlmrl.vlm.sandbox.model import (
     DEFAULT_MODEL_CFG,
     build_model,
@@ -72,7 +72,7 @@ class SceneBatches:
     """Fresh labelled frames, preprocessed for the model, from several towns."""
 
     def __init__(self, graphs: list, model_cfg: dict, seed: int) -> None:
-        from vlmrl.vlm.sandbox.scenes import SceneSampler
+        from vlmrl.sandbox.scenes import SceneSampler
 
         self.samplers = [SceneSampler(graph) for graph in graphs]
         self.preprocess = sandbox_preprocess(model_cfg)

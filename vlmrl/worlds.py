@@ -9,8 +9,8 @@ from __future__ import annotations
 from typing import Any
 
 from vlmrl.config import EnvConfig
+from vlmrl.core.errors import UserError
 from vlmrl.envs.driving_env import DrivingEnv
-from vlmrl.errors import UserError
 
 WORLDS = ("sim", "carla")
 

@@ -6,7 +6,7 @@ import argparse
 import json
 import sys
 
-from vlmrl.errors import UserError
+from vlmrl.core.errors import UserError
 
 POLICIES = ("autopilot", "random")
 ROUTE_SOURCES = ("eval", "random")
@@ -71,11 +71,11 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
     from tqdm import tqdm
 
+    from vlmrl.core.state import CollisionKind
     from vlmrl.envs.autopilot import Autopilot
-    from vlmrl.envs.factory import make_env
-    from vlmrl.envs.state import CollisionKind
     from vlmrl.envs.video import VideoWriter
     from vlmrl.render.panel import video_panel
+    from vlmrl.worlds import make_env
 
     env = make_env(args.map, args.traffic, eval_mode=True, seed=args.seed, routes=args.routes)
     if args.start is not None:

@@ -37,7 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from vlmrl.errors import UserError
+    from vlmrl.core.errors import UserError
 
     if args.list:
         print_config_list()

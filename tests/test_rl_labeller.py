@@ -1,4 +1,4 @@
-"""RewardLabeler and the labelled SB3 buffers: every transition labelled once and in order, the learner
+"""RewardLabeller and the labelled SB3 buffers: every transition labelled once and in order, the learner
 only ever samples labelled rows (across ring wrap-around), the queue applies back-pressure, and the
 rewards are exactly the reward method's values for the same inputs."""
 
@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 import torch
 
+from vlmrl.core.state import DrivingState
 from vlmrl.envs.spaces import action_space, observation_space
-from vlmrl.envs.state import DrivingState
 from vlmrl.rewards import create_reward_method
 from vlmrl.rl.buffers import FRAME_INFO_KEY, STATE_INFO_KEY, LabelledReplayBuffer, LabelledRolloutBuffer
-from vlmrl.rl.labeler import RewardLabeler
+from vlmrl.rl.labeller import RewardLabeller
 from vlmrl.vlm.open_clip_backend import TINY_TEST_ARCH, OpenClipEncoder
 
 OBS_SPACE = observation_space((2, 8, 8), 15)
@@ -61,7 +61,7 @@ def tiny_encoder() -> OpenClipEncoder:
 def test_every_transition_labelled_once_in_order_with_the_methods_values():
     method = create_reward_method("reward_fn5")
     sink = Recorder()
-    labeller = RewardLabeler(method, batch_size=16, capacity=64, sink=sink)
+    labeller = RewardLabeller(method, batch_size=16, capacity=64, sink=sink)
     sizes = np.random.default_rng(0).integers(1, 7, 120)
     start = 0
     for size in sizes:
@@ -77,7 +77,7 @@ def test_every_transition_labelled_once_in_order_with_the_methods_values():
 def test_vlm_rewards_equal_score_then_reward_on_the_same_frames(tiny_encoder):
     method = create_reward_method("vlm_rl")
     sink = Recorder()
-    labeller = RewardLabeler(method, tiny_encoder, batch_size=8, capacity=32, sink=sink)
+    labeller = RewardLabeller(method, tiny_encoder, batch_size=8, capacity=32, sink=sink)
     rng = np.random.default_rng(1)
     frames = rng.integers(0, 256, (40, 64, 64, 3), dtype=np.uint8)
     state = states(40)
@@ -97,7 +97,7 @@ def test_vlm_rewards_equal_score_then_reward_on_the_same_frames(tiny_encoder):
 def test_full_queue_blocks_the_submitter_until_a_batch_is_labelled():
     gate = threading.Event()
     sink = Recorder(gate)
-    labeller = RewardLabeler(create_reward_method("tirl"), batch_size=4, capacity=8, sink=sink)
+    labeller = RewardLabeller(create_reward_method("tirl"), batch_size=4, capacity=8, sink=sink)
     labeller.submit(np.arange(4), states(4))  # the worker takes these and waits in the sink
     labeller.submit(np.arange(4, 8), states(4))  # queue full: 8 transitions not yet labelled
     blocked = threading.Thread(target=labeller.submit, args=(np.arange(8, 10), states(2)))
@@ -116,7 +116,7 @@ def test_worker_error_reaches_the_training_thread():
     def broken_sink(keys, rewards, scores):
         raise ValueError("disk full")
 
-    labeller = RewardLabeler(create_reward_method("tirl"), batch_size=2, sink=broken_sink)
+    labeller = RewardLabeller(create_reward_method("tirl"), batch_size=2, sink=broken_sink)
     labeller.submit(np.arange(2), states(2))
     with pytest.raises(RuntimeError, match="disk full"):
         labeller.flush()
@@ -138,7 +138,7 @@ def test_replay_buffer_samples_only_labelled_rows_across_wrap_around():
     assert size == 50
     gate = threading.Event()
     gate.set()
-    labeller = RewardLabeler(create_reward_method("reward_fn5"), batch_size=4, capacity=16)
+    labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=4, capacity=16)
     buffer.attach(labeller)
     sink = labeller.sink
 
@@ -177,7 +177,7 @@ def test_replay_buffer_samples_only_labelled_rows_across_wrap_around():
 def test_replay_buffer_waits_for_the_first_labels_instead_of_sampling_placeholders():
     buffer = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
     gate = threading.Event()
-    labeller = RewardLabeler(create_reward_method("reward_fn5"), batch_size=1, capacity=8)
+    labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=1, capacity=8)
     buffer.attach(labeller)
     sink = labeller.sink
     labeller.sink = lambda keys, rewards, scores: (gate.wait(), sink(keys, rewards, scores))
@@ -192,7 +192,7 @@ def test_replay_buffer_waits_for_the_first_labels_instead_of_sampling_placeholde
 
 def test_replay_buffer_save_and_load_round_trip(tmp_path):
     buffer = LabelledReplayBuffer(30, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
-    labeller = RewardLabeler(create_reward_method("reward_fn5"), batch_size=4, capacity=8)
+    labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=4, capacity=8)
     buffer.attach(labeller)
     for row in range(40):
         buffer.add(*replay_step(row, 1))
@@ -217,7 +217,7 @@ def test_rollout_labels_are_added_before_advantages_and_stale_ones_dropped():
         n_steps, OBS_SPACE, ACT_SPACE, device="cpu", gamma=0.9, gae_lambda=1.0, n_envs=n_envs
     )
     gate = threading.Event()
-    labeller = RewardLabeler(create_reward_method("reward_fn5"), batch_size=4, capacity=64)
+    labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=4, capacity=64)
     buffer.attach(labeller)
     sink = labeller.sink
     labeller.sink = lambda keys, rewards, scores: (gate.wait(), sink(keys, rewards, scores))
@@ -245,7 +245,7 @@ def test_rollout_labels_are_added_before_advantages_and_stale_ones_dropped():
 
 def test_frames_leave_the_infos_once_submitted(tiny_encoder):
     buffer = LabelledReplayBuffer(10, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
-    labeller = RewardLabeler(create_reward_method("vlm_rl"), tiny_encoder, batch_size=2, capacity=4)
+    labeller = RewardLabeller(create_reward_method("vlm_rl"), tiny_encoder, batch_size=2, capacity=4)
     buffer.attach(labeller)
     obs, next_obs, actions, rewards, dones, infos = replay_step(0, 1)
     infos[0][FRAME_INFO_KEY] = np.zeros((32, 32, 3), np.uint8)

@@ -1,6 +1,6 @@
-"""Building worlds and envs by name: the one place where `vlmrl.envs` reaches for a World implementation.
+"""The composition root: builds a World and a DrivingEnv by name (the only room that knows every world).
 
-`make_env` is the entry point of the gymnasium id `vlmrl/Driving-v0`:
+`make_env` is the entry point of the gymnasium id `vlmrl/Driving-v0` (registered on `import vlmrl`):
 `gymnasium.make("vlmrl/Driving-v0", map="Town02.xodr", traffic="regular", eval_mode=False, seed=0)`.
 """
 
@@ -10,25 +10,26 @@ from typing import Any
 
 from vlmrl.config import EnvConfig
 from vlmrl.core.errors import UserError
+from vlmrl.core.world import World
 from vlmrl.envs.driving_env import DrivingEnv
+from vlmrl.maps import load_map
+from vlmrl.sim.world import SimWorld
 
 WORLDS = ("sim", "carla")
 
 
-def make_world(config: EnvConfig, *, seed: int | None = 0, **world_kwargs: Any):
-    """The World named by `config.world` on `config.map` (the embedded simulator unless 'carla')."""
-    from vlmrl.maps import load_map
+def check_world(world: str) -> None:
+    """UserError unless `world` names a world this installation can build."""
+    if world not in WORLDS:
+        raise UserError(f"unknown world {world!r}: use one of {', '.join(WORLDS)}")
+    if world == "carla":
+        raise UserError("world 'carla' (the CARLA server backend) is not built yet: use world 'sim'")
 
-    graph = load_map(config.map)
-    if config.world == "sim":
-        from vlmrl.sim.world import SimWorld
 
-        return SimWorld(graph, seed=seed, **world_kwargs)
-    try:
-        from vlmrl.carla.world import CarlaWorld
-    except ImportError:
-        raise UserError("world 'carla' is not available in this installation: use world 'sim'") from None
-    return CarlaWorld(graph, **world_kwargs)
+def make_world(config: EnvConfig, *, seed: int | None = 0, **world_kwargs: Any) -> World:
+    """The World named by `config.world` on `config.map`."""
+    check_world(config.world)
+    return SimWorld(load_map(config.map), seed=seed, **world_kwargs)
 
 
 def make_env(
@@ -43,8 +44,7 @@ def make_env(
     **env_kwargs: Any,
 ) -> DrivingEnv:
     """A DrivingEnv on a fresh world: `map` is a shipped town's name or an .xodr path (default: the config's)."""
-    if world not in WORLDS:
-        raise UserError(f"unknown world {world!r}: use one of {', '.join(WORLDS)}")
+    check_world(world)
     config = EnvConfig(world=world, map=map or EnvConfig().map)
     built = make_world(config, seed=seed if seed is not None else 0, **(world_kwargs or {}))
     return DrivingEnv(

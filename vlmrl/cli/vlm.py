@@ -55,8 +55,8 @@ def add_score_command(subparsers: argparse._SubParsersAction) -> None:
 
 def run_score(args: argparse.Namespace) -> int:
     from vlmrl.core.errors import UserError
+    from vlmrl.eval.workbench import encode_frames, image_paths, plot_scores, read_rgb, score_goals
     from vlmrl.vlm import load_encoder
-    from vlmrl.vlm.workbench import encode_frames, image_paths, plot_scores, read_rgb, score_goals
 
     if not 0.0 <= args.alpha <= 1.0:
         raise UserError(f"--alpha {args.alpha}: must lie in [0, 1]")

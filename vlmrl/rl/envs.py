@@ -34,8 +34,6 @@ class LabellingInputs(gym.Wrapper):
 
 def build_env(config: ExperimentConfig, seed: int, with_frames: bool) -> gym.Env:
     """One training env for the config's world, map and traffic."""
-    import vlmrl  # noqa: F401  (registers vlmrl/Driving-v0)
-
     env = gym.make(
         "vlmrl/Driving-v0",
         map=config.env.map,

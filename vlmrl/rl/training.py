@@ -98,19 +98,11 @@ def check_runnable(config: ExperimentConfig):
     """(reward method, encoder or None): everything a run needs from outside, or one UserError."""
     from vlmrl.maps import load_map
     from vlmrl.rewards import reward_method_from_config
+    from vlmrl.worlds import check_world
 
     method = reward_method_from_config(config)
-    if config.env.world == "carla":
-        from vlmrl.doctor import probe_carla
-
-        server = probe_carla(config.carla.host, config.carla.port)
-        if not server["reachable"]:
-            raise UserError(
-                f"config {config.name!r} needs a CARLA server at {config.carla.host}:{config.carla.port} "
-                f"({server.get('detail', 'not reachable')}): start one, or use --set env.world=sim"
-            )
-    else:
-        load_map(config.env.map)
+    check_world(config.env.world)
+    load_map(config.env.map)
     encoder = None
     if method.needs_vlm:
         from vlmrl.vlm import load_encoder

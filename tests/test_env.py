@@ -82,7 +82,7 @@ def test_observations_match_the_space(town02):
             obs, info = env.reset()
     waypoints = obs["waypoints"]
     assert (
-        np.all(np.diff(waypoints[:, 0]) > -1e-3) or env.tracker.progress > 0.9
+        np.all(np.diff(waypoints[:, 0]) > -1e-3) or env.route_tracker.progress > 0.9
     )  # ahead, ordered along the route
     assert obs["bev"][7].max() == 255 and obs["bev"][0].max() == 255
 
@@ -154,13 +154,13 @@ def test_routes_chain_without_teleport_until_3000_m(town02):
     env = make_env(town02, "empty", seed=2)
     autopilot = Autopilot()
     env.reset()
-    plans, max_step, starts_near_ego = [env.plan], 0.0, []
+    plans, max_step, starts_near_ego = [env.route], 0.0, []
     for _ in range(20000):
         _, _, terminated, truncated, info = env.step(autopilot(env))
         max_step = max(max_step, float(info["state"].distance_step_m))
-        if env.plan is not plans[-1]:
-            plans.append(env.plan)
-            starts_near_ego.append(float(np.linalg.norm(env.plan.waypoints[0] - env.snapshot.ego_xy)))
+        if env.route is not plans[-1]:
+            plans.append(env.route)
+            starts_near_ego.append(float(np.linalg.norm(env.route.waypoints[0] - env.snapshot.ego_xy)))
         if terminated or truncated:
             break
     state = info["state"]
@@ -226,7 +226,7 @@ def test_eval_episode_ends_at_the_route_end_with_success(town02, graph):
     state = info["state"]
     assert terminated and info["termination"] == "route_end" and info["is_success"]
     assert bool(state.success) and float(state.route_progress) > 0.99
-    assert np.linalg.norm(env.snapshot.ego_xy - env.plan.waypoints[-1]) <= 5.0
+    assert np.linalg.norm(env.snapshot.ego_xy - env.route.waypoints[-1]) <= 5.0
 
 
 def test_driving_state_has_every_field_as_a_0d_array(town02):

@@ -132,7 +132,7 @@ def test_cpu_profile_changes_are_applied_and_recorded():
         (["--set", "reward.method=nope", "--run-dir", "RUN"], "unknown reward method 'nope'"),
         (
             ["--config", "chen_sac", "--set", "env.world=carla", "--set", "carla.port=9", "--run-dir", "RUN"],
-            "needs a CARLA server",
+            "is not built yet",
         ),
         (["--config", "vlm_rl_clip_bigg", "--run-dir", "RUN"], "ViT-bigG-14"),
         (["--config", "chen_sac", "--set", "env.map=no_such_town", "--run-dir", "RUN"], "no_such_town"),

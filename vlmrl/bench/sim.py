@@ -134,15 +134,13 @@ def _traffic_only(world, vehicles: int, steps: int, seed: int) -> dict:
 
 
 def _env_steps(world, vehicles: int, steps: int, seed: int) -> dict:
-    try:
-        from vlmrl.envs.autopilot import Autopilot
-        from vlmrl.envs.driving_env import DrivingEnv
-    except ImportError:
-        return {"env": "unavailable (vlmrl.envs missing)"}
+    from vlmrl.envs.autopilot import Autopilot
+    from vlmrl.envs.driving_env import DrivingEnv
+    from vlmrl.render.bev import BEV_SPEC, BevRenderer
+
     timed_world = _Timed(world, "step")
-    env = DrivingEnv(timed_world, traffic=vehicles, seed=seed)
-    timed_bev = _Timed(env.bev, "render")
-    env.bev = timed_bev
+    timed_bev = _Timed(BevRenderer(world.graph, BEV_SPEC), "render")
+    env = DrivingEnv(timed_world, traffic=vehicles, seed=seed, bev_renderer=timed_bev)
     policy = Autopilot()
     timers = (timed_world, timed_bev)
     _untimed(timers, lambda: env.reset(seed=seed))

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from vlmrl.core.geometry import wrap_angle
+from vlmrl.core.world import EgoParams
+from vlmrl.envs.route import RouteTracker
 
 CURVE_WINDOW_M = 2.0
 CROSSING_CLEARANCE_M = 3.0  # paths closer than this cross (two half widths plus a margin)
@@ -22,18 +24,13 @@ QUEUE_HEAD_M = 8.0  # a stopped vehicle this close to a conflicting junction may
 
 @dataclass(frozen=True)
 class AutopilotParams:
+    """The driver's own tuning (speeds, lookahead, IDM gains, junction patience); the car's come from the world."""
+
     cruise_kmh: float = 25.0
     max_lateral_accel_ms2: float = 2.0  # curve speed = sqrt(a_lat / curvature)
     lookahead_min_m: float = 3.5  # pure pursuit lookahead = clip(min + gain * v, min, max)
     lookahead_gain_s: float = 0.45
     lookahead_max_m: float = 10.0
-    wheelbase_m: float = 2.875  # a mid-size sedan (the embedded sim's ego; CARLA's Model 3 is 2.875 m)
-    max_steer_deg: float = 35.0  # road-wheel angle at full lock
-    steer_smoothing: float = (
-        0.75  # the world's steering filter, inverted so the applied steer follows the target
-    )
-    accel_per_throttle_ms2: float = 4.0  # pedal -> acceleration, roughly the sim car's
-    decel_per_brake_ms2: float = 8.0
     idm_accel_ms2: float = 2.0
     idm_decel_ms2: float = 3.0
     time_headway_s: float = 1.2
@@ -50,7 +47,11 @@ class AutopilotParams:
 
 
 class Autopilot:
-    """Callable policy: `autopilot(env) -> action` for a DrivingEnv (or a wrapper of one)."""
+    """Callable policy: `autopilot(env) -> action` for a DrivingEnv (or a wrapper of one).
+
+    The car's own parameters (wheelbase, steering lock, pedal gains, resistances, the world's steering
+    filter) are read from the env's world on every call, so the autopilot stays in tune with the car.
+    """
 
     def __init__(self, params: AutopilotParams | None = None) -> None:
         self.params = params or AutopilotParams()
@@ -62,20 +63,21 @@ class Autopilot:
         core = env.unwrapped
         if core.graph is not self._graph:
             self._prepare_graph(core.graph)
-        if core.plan is not self._plan:
-            self._prepare_route(core.plan)
+        if core.route is not self._plan:
+            self._prepare_route(core.route)
+        car, smoothing = core.world.ego_params, core.world.steer_smoothing
         snap = core.snapshot
-        tracker = core.tracker
+        tracker = core.route_tracker
         speed = float(snap.ego_speed_ms)
         ego_xy = np.asarray(snap.ego_xy, dtype=np.float64)
         yaw = float(snap.ego_yaw_rad)
-        steer = self._steer(tracker, ego_xy, yaw, speed, float(snap.ego_control.steer))
+        steer = self._steer(car, smoothing, tracker, ego_xy, yaw, speed, float(snap.ego_control.steer))
         accel = self._accel(snap, tracker.projection.progress_m, ego_xy, yaw, speed)
         if accel >= 0.0:
-            resist = 0.3 + 5e-4 * speed * speed
-            pedal = (accel + resist) / (self.params.accel_per_throttle_ms2 * max(1.0 - speed / 50.0, 0.2))
+            resist = car.rolling_decel_ms2 + car.drag_per_ms2 * speed * speed
+            pedal = (accel + resist) / (car.max_accel_ms2 * max(1.0 - speed / car.top_speed_ms, 0.2))
         else:
-            pedal = accel / self.params.decel_per_brake_ms2
+            pedal = accel / car.max_brake_ms2
         return np.array([steer, np.clip(pedal, -1.0, 1.0)], dtype=np.float32)
 
     # ------------------------------------------------------------------ per map / per route tables
@@ -115,9 +117,19 @@ class Autopilot:
             self._crossings.append((float(s[first]), float(s[last]), lanes, xy[first : last + 1]))
 
     # ------------------------------------------------------------------ steering
-    def _steer(self, tracker, ego_xy: np.ndarray, yaw: float, speed: float, applied: float) -> float:
+    def _steer(
+        self,
+        car: EgoParams,
+        smoothing: float,
+        tracker: RouteTracker,
+        ego_xy: np.ndarray,
+        yaw: float,
+        speed: float,
+        applied: float,
+    ) -> float:
+        """Pure pursuit toward the route point one lookahead ahead, through the world's steering filter."""
         p = self.params
-        rear = ego_xy - 0.5 * p.wheelbase_m * np.array([np.cos(yaw), np.sin(yaw)])
+        rear = ego_xy - car.centre_offset_m * np.array([np.cos(yaw), np.sin(yaw)])
         lookahead = float(
             np.clip(p.lookahead_min_m + p.lookahead_gain_s * speed, p.lookahead_min_m, p.lookahead_max_m)
         )
@@ -125,9 +137,9 @@ class Autopilot:
         to_target = target - rear
         alpha = wrap_angle(np.arctan2(to_target[1], to_target[0]) - yaw)
         distance = max(float(np.linalg.norm(to_target)), 1.0)
-        wheel = np.arctan(2.0 * p.wheelbase_m * np.sin(alpha) / distance)
-        desired = float(np.clip(wheel / np.radians(p.max_steer_deg), -1.0, 1.0))
-        command = (desired - p.steer_smoothing * applied) / (1.0 - p.steer_smoothing)
+        wheel = np.arctan(2.0 * car.wheelbase_m * np.sin(alpha) / distance)
+        desired = float(np.clip(wheel / np.radians(car.max_steer_deg), -1.0, 1.0))
+        command = (desired - smoothing * applied) / (1.0 - smoothing)
         return float(np.clip(command, -1.0, 1.0))
 
     # ------------------------------------------------------------------ speed

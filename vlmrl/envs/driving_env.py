@@ -15,6 +15,10 @@ Actions: (steer, throttle/brake) in [-1, 1]^2, values outside are clipped to the
 infinite action raises ValueError before anything moves (it would silently corrupt the world).
 The env's own reward is `reward_fn(state)` when given, else 0: rewards are computed from
 `info["state"]` by the reward room (or written back by the labeller).
+
+Public surface beyond gymnasium's (for the autopilot, `vlmrl drive`, evaluators and benchmarks), all
+read-only: `world`, `graph`, `snapshot` (the last WorldSnapshot), `route` (the RoutePlan being
+driven), `route_pair` (its spawn indices), `route_tracker` (progress along it), `vlm_frame()`.
 """
 
 from __future__ import annotations
@@ -22,7 +26,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
 from typing import Any
 
 import gymnasium as gym
@@ -30,8 +33,10 @@ import numpy as np
 
 from vlmrl.core.errors import UserError
 from vlmrl.core.geometry import box_corners, to_ego_frame, wrap_angle
+from vlmrl.core.graph import LaneGraph
 from vlmrl.core.state import CollisionKind, DrivingState, Termination
 from vlmrl.core.vocabulary import traffic_count
+from vlmrl.core.world import VehicleControl, World, WorldSnapshot
 from vlmrl.envs.eval_routes import eval_routes
 from vlmrl.envs.route import N_WAYPOINTS, RouteTracker
 from vlmrl.envs.spaces import action_space, observation_space, state_vector, waypoint_array
@@ -45,15 +50,6 @@ ROUTE_ATTEMPTS = 50
 LATERAL_HISTORY = 30
 FRONT_DISTANCE_CAP_M = 20.0
 ROUTE_DRAW_AHEAD = 80  # waypoints ahead passed to the BEV (more than its reach)
-
-
-@dataclass
-class Control:
-    """A world control (the fields of the World protocol's VehicleControl; worlds read them by name)."""
-
-    steer: float
-    throttle: float
-    brake: float
 
 
 def population_std(values) -> float:
@@ -81,7 +77,7 @@ class DrivingEnv(gym.Env):
 
     def __init__(
         self,
-        world,
+        world: World,
         *,
         traffic: str | int = "regular",
         eval_mode: bool = False,
@@ -97,14 +93,15 @@ class DrivingEnv(gym.Env):
         reward_fn: Callable[[DrivingState], float] | None = None,
         bev_spec: ViewSpec = BEV_SPEC,
         frame_spec: ViewSpec = FRAME_SPEC,
+        bev_renderer: BevRenderer | None = None,
     ) -> None:
+        """`bev_renderer` replaces the default rasteriser for `bev_spec` (to change or instrument the BEV)."""
         if render_mode not in (None, "rgb_array"):
             raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or leave it unset")
         routes = routes or ("eval" if eval_mode else "random")
         if routes not in ("eval", "random"):
             raise UserError(f"unknown route source {routes!r}: use 'eval' or 'random'")
         self.world = world
-        self.graph = world.graph
         self.n_vehicles = traffic_count(traffic)
         self.eval_mode = eval_mode
         self.route_source = routes
@@ -116,26 +113,61 @@ class DrivingEnv(gym.Env):
         self.stall_steps = int(round(stall_time_s / world.dt))
         self.success_radius_m = success_radius_m
         self.reward_fn = reward_fn
-        self.bev = BevRenderer(self.graph, bev_spec)
-        self.frame_renderer = FrameRenderer(self.graph, frame_spec)
-        self.history = VehicleHistory()
+        self._bev = bev_renderer or BevRenderer(world.graph, bev_spec)
+        self._frame_renderer = FrameRenderer(world.graph, frame_spec)
+        self._history = VehicleHistory()
         self.action_space = action_space()
-        self.observation_space = observation_space(self.bev.shape, N_WAYPOINTS)
-        if len(self.graph.spawn_points) < 2:
+        self.observation_space = observation_space(self._bev.shape, N_WAYPOINTS)
+        if len(world.graph.spawn_points) < 2:
             raise UserError(
-                f"map {self.graph.name!r} has fewer than two spawn points: no route can be planned"
+                f"map {world.graph.name!r} has fewer than two spawn points: no route can be planned"
             )
         self._pending_seed = seed  # used by the first reset() that is given no seed
         self._eval_cursor = 0
         self._world_traffic: int | None = None
-        self.snapshot = None
-        self.tracker: RouteTracker | None = None
-        self.plan: RoutePlan | None = None
-        self.route_pair: tuple[int, int] | None = None
+        self._snapshot: WorldSnapshot | None = None
+        self._tracker: RouteTracker | None = None
+        self._plan: RoutePlan | None = None
+        self._route_pair: tuple[int | None, int] | None = None
         self._frame: np.ndarray | None = None
+
+    # ------------------------------------------------------------------ read-only surface
+    @property
+    def graph(self) -> LaneGraph:
+        """The road network the world runs on."""
+        return self.world.graph
+
+    @property
+    def snapshot(self) -> WorldSnapshot:
+        """The world's state after the last reset() or step()."""
+        if self._snapshot is None:
+            raise RuntimeError("call reset() before reading the env's snapshot")
+        return self._snapshot
+
+    @property
+    def route(self) -> RoutePlan:
+        """The route being driven now (a chained route replaces it in training)."""
+        if self._plan is None:
+            raise RuntimeError("call reset() before reading the env's route")
+        return self._plan
+
+    @property
+    def route_pair(self) -> tuple[int | None, int]:
+        """(start, goal) spawn indices of the current route; start is None for a route chained mid-episode."""
+        if self._route_pair is None:
+            raise RuntimeError("call reset() before reading the env's route")
+        return self._route_pair
+
+    @property
+    def route_tracker(self) -> RouteTracker:
+        """The ego's projection onto the current route (progress, lateral offset, points ahead)."""
+        if self._tracker is None:
+            raise RuntimeError("call reset() before reading the env's route")
+        return self._tracker
 
     # ------------------------------------------------------------------ episode control
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Start an episode: re-seed the world, pick the first route, spawn the ego at its start."""
         if seed is None:
             seed, self._pending_seed = self._pending_seed, None
         super().reset(seed=seed)
@@ -148,20 +180,18 @@ class DrivingEnv(gym.Env):
         self._start_route(plan_route(self.graph, start, goal), (start, goal))
         x, y, yaw_deg = self.graph.spawn_points[start]
         self.world.spawn_ego(float(x), float(y), float(yaw_deg))
-        self.snapshot = self.world.step(Control(0.0, 0.0, 1.0))
-        self.tracker.update(np.asarray(self.snapshot.ego_xy, dtype=np.float64))
-        self.history.clear()
+        self._snapshot = snap = self.world.step(VehicleControl(0.0, 0.0, 1.0))
+        self.route_tracker.update(np.asarray(snap.ego_xy, dtype=np.float64))
+        self._history.clear()
         self._distance_m = 0.0
         self._routes_done = 0
         self._stalled_steps = 0
         self._steer_count = 0
         self._steer_sum = 0.0
         self._steer_sq_sum = 0.0
-        self._prev_xy = np.array(self.snapshot.ego_xy, dtype=np.float64)
-        self._record(self.snapshot)
-        self.state = self._driving_state(
-            distance_step=0.0, collision=None, success=False, termination=Termination.NONE
-        )
+        self._prev_xy = np.array(snap.ego_xy, dtype=np.float64)
+        self._record(snap)
+        self.state = self._driving_state(0.0, None, False, Termination.NONE, False)
         return self._observation(), self._info(done=False)
 
     def _first_route(self, options: dict) -> tuple[int, int]:
@@ -193,6 +223,7 @@ class DrivingEnv(gym.Env):
         )
 
     def check_spawn_index(self, index: int, role: str) -> None:
+        """UserError unless `index` is one of the map's spawn points; `role` names it in the message."""
         n = len(self.graph.spawn_points)
         if not 0 <= index < n:
             raise UserError(
@@ -200,18 +231,15 @@ class DrivingEnv(gym.Env):
             )
 
     def _start_route(self, plan: RoutePlan, pair: tuple[int | None, int]) -> None:
-        self.plan = plan
-        self.route_pair = pair
-        self.tracker = RouteTracker(plan.waypoints, plan.yaw_rad)
+        self._plan = plan
+        self._route_pair = pair
+        self._tracker = RouteTracker(plan.waypoints, plan.yaw_rad)
         self._lateral_history: deque[float] = deque(maxlen=LATERAL_HISTORY)
 
-    def _chain_route(self) -> bool:
-        """Plan a new route from the ego's pose to a random spawn point; False if none could be planned."""
-        pose = (
-            float(self.snapshot.ego_xy[0]),
-            float(self.snapshot.ego_xy[1]),
-            float(np.degrees(self.snapshot.ego_yaw_rad)),
-        )
+    def _next_route(self) -> tuple[RoutePlan, int] | None:
+        """A route from the ego's pose to a random spawn point (and its goal), or None if none was found."""
+        snap = self.snapshot
+        pose = (float(snap.ego_xy[0]), float(snap.ego_xy[1]), float(np.degrees(snap.ego_yaw_rad)))
         n = len(self.graph.spawn_points)
         for _ in range(ROUTE_ATTEMPTS):
             goal = int(self.np_random.integers(n))
@@ -220,56 +248,82 @@ class DrivingEnv(gym.Env):
             except UserError:
                 continue
             if plan.length_m >= MIN_ROUTE_M:
-                self._start_route(plan, (None, goal))
-                self.tracker.update(np.asarray(self.snapshot.ego_xy, dtype=np.float64))
-                return True
-        return False
+                return plan, goal
+        return None
 
     # ------------------------------------------------------------------ stepping
     def step(self, action):
-        steer, pedal = parse_action(action)
-        if self.snapshot is None:
+        """Apply (steer, throttle/brake), advance the world one step, decide the episode's end."""
+        steer_pedal = parse_action(action)
+        if self._snapshot is None:
             raise RuntimeError("call reset() before step()")
-        control = Control(steer=steer, throttle=max(pedal, 0.0), brake=max(-pedal, 0.0))
-        self.snapshot = snap = self.world.step(control)
+        distance_step, collision = self._advance(steer_pedal)
+        speed_kmh = 3.6 * float(self.snapshot.ego_speed_ms)
+        self._stalled_steps = self._stalled_steps + 1 if speed_kmh < self.stall_speed_kmh else 0
+        termination = self._termination(collision, speed_kmh)
+        tracker = self.route_tracker
+        success = tracker.finished and tracker.projection.distance_to_end_m <= self.success_radius_m
+        chained = None
+        if tracker.finished and termination == Termination.NONE:
+            chained = self._next_route()
+            if chained is None:  # nowhere left to drive: end as if the distance budget were spent
+                termination = Termination.DISTANCE
+        truncated = self._is_truncation(termination)
+        self.state = self._driving_state(distance_step, collision, success, termination, truncated)
+        if chained is not None:
+            self._routes_done += 1
+            plan, goal = chained
+            self._start_route(plan, (None, goal))
+            self.route_tracker.update(np.asarray(self.snapshot.ego_xy, dtype=np.float64))
+        terminated = termination != Termination.NONE and not truncated
+        reward = float(self.reward_fn(self.state)) if self.reward_fn is not None else 0.0
+        return self._observation(), reward, terminated, truncated, self._info(done=terminated or truncated)
+
+    def _advance(self, action: tuple[float, float]) -> tuple[float, tuple[int, float] | None]:
+        """Step the world under the action; (metres driven on this step, this step's collision or None)."""
+        steer, pedal = action
+        control = VehicleControl(steer=steer, throttle=max(pedal, 0.0), brake=max(-pedal, 0.0))
+        self._snapshot = snap = self.world.step(control)
         ego_xy = np.array(snap.ego_xy, dtype=np.float64)
         distance_step = math.hypot(ego_xy[0] - self._prev_xy[0], ego_xy[1] - self._prev_xy[1])
         self._prev_xy = ego_xy
         self._distance_m += distance_step
         collision = self._ego_collision(snap)
-        self.tracker.update(ego_xy)
+        self.route_tracker.update(ego_xy)
         self._record(snap)
-        speed_kmh = 3.6 * float(snap.ego_speed_ms)
-        self._stalled_steps = self._stalled_steps + 1 if speed_kmh < self.stall_speed_kmh else 0
+        return distance_step, collision
 
-        termination, success, truncated = Termination.NONE, False, False
-        route_done = self.tracker.finished
-        if route_done:
-            success = self.tracker.projection.distance_to_end_m <= self.success_radius_m
+    def _termination(self, collision: tuple[int, float] | None, speed_kmh: float) -> Termination:
+        """Why the episode ends on this step, the first of the paper's reasons that holds; NONE while it goes on."""
         if collision is not None:
-            termination = Termination.COLLISION
-        elif not self.eval_mode and abs(self.tracker.projection.lateral_offset_m) > self.max_lateral_offset_m:
-            termination = Termination.OFF_ROUTE
-        elif not self.eval_mode and self.max_speed_kmh is not None and speed_kmh > self.max_speed_kmh:
-            termination = Termination.TOO_FAST
-        elif self._stalled_steps >= self.stall_steps:
-            termination = Termination.STALLED
-        elif route_done and self.eval_mode:
-            termination = Termination.ROUTE_END
-        elif self._distance_m >= self.max_distance_m:
-            termination, truncated = Termination.DISTANCE, True
+            return Termination.COLLISION
+        if self._is_off_route():
+            return Termination.OFF_ROUTE
+        if self._is_too_fast(speed_kmh):
+            return Termination.TOO_FAST
+        if self._stalled_steps >= self.stall_steps:
+            return Termination.STALLED
+        if self.eval_mode and self.route_tracker.finished:
+            return Termination.ROUTE_END
+        if self._distance_m >= self.max_distance_m:
+            return Termination.DISTANCE
+        return Termination.NONE
 
-        self.state = self._driving_state(distance_step, collision, success, termination, truncated)
-        if route_done and termination == Termination.NONE:
-            self._routes_done += 1
-            if not self._chain_route():
-                termination, truncated = Termination.DISTANCE, True
-                self.state.termination = np.asarray(int(termination))
-        terminated = termination != Termination.NONE and not truncated
-        reward = float(self.reward_fn(self.state)) if self.reward_fn is not None else 0.0
-        return self._observation(), reward, terminated, truncated, self._info(done=terminated or truncated)
+    def _is_off_route(self) -> bool:
+        """Training only: farther than max_lateral_offset_m from the route's lane centre."""
+        offset = self.route_tracker.projection.lateral_offset_m
+        return not self.eval_mode and abs(offset) > self.max_lateral_offset_m
 
-    def _ego_collision(self, snap) -> tuple[int, float] | None:
+    def _is_too_fast(self, speed_kmh: float) -> bool:
+        """Training only, when max_speed_kmh is set: above it."""
+        return not self.eval_mode and self.max_speed_kmh is not None and speed_kmh > self.max_speed_kmh
+
+    @staticmethod
+    def _is_truncation(termination: Termination) -> bool:
+        """The distance budget is a truncation (the task has no natural end there); every other end terminates."""
+        return termination == Termination.DISTANCE
+
+    def _ego_collision(self, snap: WorldSnapshot) -> tuple[int, float] | None:
         """(CollisionKind, ego speed km/h) of this step's collision, vehicle hits first; off-road counts as STATIC."""
         events = list(snap.collisions)
         if events:
@@ -281,16 +335,16 @@ class DrivingEnv(gym.Env):
         return None
 
     # ------------------------------------------------------------------ outputs
-    def _record(self, snap) -> None:
+    def _record(self, snap: WorldSnapshot) -> None:
         """Update the per-step accumulators: vehicle history, steering statistics, lateral-offset window."""
-        self._lateral_history.append(self.tracker.projection.lateral_offset_m)
+        self._lateral_history.append(self.route_tracker.projection.lateral_offset_m)
         steer = float(snap.ego_control.steer)
         self._steer_count += 1
         self._steer_sum += steer
         self._steer_sq_sum += steer * steer
         self._actor_corners = box_corners(snap.actor_xy, snap.actor_yaw_rad, snap.actor_extent)
         self._ego_corners = box_corners(snap.ego_xy, snap.ego_yaw_rad, snap.ego_extent)[0]
-        self.history.push(self._actor_corners)
+        self._history.push(self._actor_corners)
         self._frame = None
 
     def _driving_state(
@@ -299,10 +353,11 @@ class DrivingEnv(gym.Env):
         collision: tuple[int, float] | None,
         success: bool,
         termination: Termination,
-        truncated: bool = False,
+        truncated: bool,
     ) -> DrivingState:
+        """The DrivingState of the current step (fields 0-d arrays), as rewards and metrics read it."""
         snap = self.snapshot
-        projection = self.tracker.projection
+        projection = self.route_tracker.projection
         control = snap.ego_control
         mean_steer = self._steer_sum / self._steer_count
         steer_var = max(self._steer_sq_sum / self._steer_count - mean_steer**2, 0.0)
@@ -327,14 +382,14 @@ class DrivingEnv(gym.Env):
             collision_speed_kmh=np.asarray(speed_at_impact),
             distance_step_m=np.asarray(distance_step),
             distance_driven_m=np.asarray(self._distance_m),
-            route_progress=np.asarray(self.tracker.progress),
-            routes_completed=np.asarray(self._routes_done + self.tracker.progress),
+            route_progress=np.asarray(self.route_tracker.progress),
+            routes_completed=np.asarray(self._routes_done + self.route_tracker.progress),
             success=np.asarray(success),
             terminal=np.asarray(termination != Termination.NONE and not truncated),
             termination=np.asarray(int(termination), dtype=np.int64),
         )
 
-    def _front_distance(self, snap) -> float:
+    def _front_distance(self, snap: WorldSnapshot) -> float:
         """Free distance ahead of the ego's front along its heading to the nearest vehicle in its corridor (<= 20 m)."""
         if len(snap.actor_xy) == 0:
             return FRONT_DISTANCE_CAP_M
@@ -354,12 +409,12 @@ class DrivingEnv(gym.Env):
         snap = self.snapshot
         ego_xy = np.array(snap.ego_xy, dtype=np.float64)
         yaw = float(snap.ego_yaw_rad)
-        vehicles = [self.history.back(k) for k in HISTORY_STEPS]
-        bev = self.bev.render(
+        vehicles = [self._history.back(k) for k in HISTORY_STEPS]
+        bev = self._bev.render(
             ego_xy,
             yaw,
             self._ego_corners,
-            self.tracker.window(ROUTE_BEHIND_POINTS, ROUTE_DRAW_AHEAD),
+            self.route_tracker.window(ROUTE_BEHIND_POINTS, ROUTE_DRAW_AHEAD),
             vehicles,
         )
         control = snap.ego_control
@@ -368,7 +423,7 @@ class DrivingEnv(gym.Env):
             "state": state_vector(
                 float(control.steer), float(control.throttle), float(control.brake), float(snap.ego_speed_ms)
             ),
-            "waypoints": waypoint_array(to_ego_frame(self.tracker.ahead(N_WAYPOINTS), ego_xy, yaw)),
+            "waypoints": waypoint_array(to_ego_frame(self.route_tracker.ahead(N_WAYPOINTS), ego_xy, yaw)),
         }
 
     def _info(self, done: bool) -> dict[str, Any]:
@@ -380,11 +435,9 @@ class DrivingEnv(gym.Env):
 
     def vlm_frame(self) -> np.ndarray:
         """The RGB top-down frame (H, W, 3) uint8 of the current step, for the VLM (computed once per step)."""
-        if self.snapshot is None:
-            raise RuntimeError("call reset() before vlm_frame()")
         if self._frame is None:
             snap = self.snapshot
-            self._frame = self.frame_renderer.render(
+            self._frame = self._frame_renderer.render(
                 np.asarray(snap.ego_xy, dtype=np.float64),
                 float(snap.ego_yaw_rad),
                 self._ego_corners,

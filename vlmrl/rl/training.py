@@ -17,11 +17,18 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from vlmrl.config import ExperimentConfig, dump_config, load_config
 from vlmrl.core.errors import UserError
 from vlmrl.rl.profiles import default_profile, profile_changes
+
+if TYPE_CHECKING:
+    from stable_baselines3.common.vec_env import VecEnv
+
+    from vlmrl.rl.algorithms import LabelledPPO, LabelledSAC
+    from vlmrl.rl.labeller import RewardLabeller
+    from vlmrl.rl.monitor import EpisodeTracker
 
 CONFIG_FILE = "config.yaml"
 LAST_DIR = "last"
@@ -119,6 +126,16 @@ def resolve_device(name: str) -> str:
     return name
 
 
+@dataclass
+class _Session:
+    """The live parts of one run, built together and closed together."""
+
+    env: VecEnv
+    labeller: RewardLabeller
+    tracker: EpisodeTracker
+    model: LabelledSAC | LabelledPPO
+
+
 class Trainer:
     """Builds and runs one training run; `run()` returns its summary and leaves a resumable checkpoint."""
 
@@ -141,21 +158,35 @@ class Trainer:
         self.method, self.encoder = check_runnable(config)
 
     def run(self) -> TrainingSummary:
+        """Train to `train.total_steps` (or until Ctrl-C), checkpointing as configured; the run's summary."""
         import torch
-        from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
 
+        torch.set_num_threads(self.config.train.torch_threads)
+        self._write_config()
+        session = self._build_session(resolve_device(self.config.train.device))
+        callback = self._callback(session)
+        start_step, start_updates = session.model.num_timesteps, session.model._n_updates
+        try:
+            wall, window = self._learn(session, callback)
+        finally:
+            session.labeller.close()
+            session.env.close()
+        return self._summary(session, callback, start_step, start_updates, wall, window)
+
+    def _write_config(self) -> None:
+        """The resolved config into the run folder (created here, after every check has passed)."""
+        if self.run_dir is not None:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            (self.run_dir / CONFIG_FILE).write_text(dump_config(self.config))
+
+    def _build_session(self, device: str) -> _Session:
+        """Env, labeller, episode tracker and model: fresh, or restored from `last/` on --resume."""
         from vlmrl.rl.algorithms import LabelledSAC, build_model, load_model
         from vlmrl.rl.envs import make_vec_env
         from vlmrl.rl.labeller import RewardLabeller
-        from vlmrl.rl.logs import ResumableCsvFormat
-        from vlmrl.rl.monitor import EpisodeTracker, TrainingCallback
+        from vlmrl.rl.monitor import EpisodeTracker
 
         config, train = self.config, self.config.train
-        torch.set_num_threads(train.torch_threads)
-        device = resolve_device(train.device)
-        if self.run_dir is not None:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            (self.run_dir / CONFIG_FILE).write_text(dump_config(config))
         env = make_vec_env(config, train.n_envs, with_frames=self.method.needs_vlm)
         labeller = RewardLabeller(
             self.method,
@@ -165,36 +196,44 @@ class Trainer:
             torch_threads=train.labeller_threads,
         )
         tracker = EpisodeTracker(train.n_envs, train.metrics_window)
-        last = self.run_dir / LAST_DIR if self.run_dir is not None else None
         if self.resume:
+            last = self._last_dir()
             model = load_model(config, str(last / "model.zip"), env, device)
             tracker.load_state_dict(json.loads((last / "trainer.json").read_text()))
         else:
             model = build_model(config, env, device)
         model.attach_labeller(labeller)
         if self.resume and isinstance(model, LabelledSAC):
-            model.replay_buffer.load_from(last / "replay_buffer")
-        if self.run_dir is not None:
-            model.set_logger(
-                Logger(
-                    str(self.run_dir),
-                    [
-                        ResumableCsvFormat(str(self.run_dir / "progress.csv")),
-                        TensorBoardOutputFormat(str(self.run_dir)),
-                    ],
-                )
-            )
-        else:
-            model.set_logger(Logger(None, []))
+            model.replay_buffer.load_from(self._last_dir() / "replay_buffer")
+        model.set_logger(self._logger())
+        return _Session(env, labeller, tracker, model)
+
+    def _logger(self):
+        """SB3 logger writing progress.csv (resumable) and TensorBoard events, or nothing without a run dir."""
+        from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
+
+        from vlmrl.rl.logs import ResumableCsvFormat
+
+        if self.run_dir is None:
+            return Logger(None, [])
+        csv = ResumableCsvFormat(str(self.run_dir / "progress.csv"))
+        return Logger(str(self.run_dir), [csv, TensorBoardOutputFormat(str(self.run_dir))])
+
+    def _callback(self, session: _Session):
+        """The training callback: metrics, progress bar, periodic checkpoints and stop requests."""
+        from vlmrl.rl.monitor import TrainingCallback
+
+        train = self.config.train
 
         def save_checkpoint(step: int) -> None:
+            assert self.run_dir is not None
             (self.run_dir / "checkpoints").mkdir(exist_ok=True)
-            model.save(self.run_dir / "checkpoints" / f"model_{step}_steps.zip")
-            self._save_last(model, labeller, tracker)
+            session.model.save(self.run_dir / "checkpoints" / f"model_{step}_steps.zip")
+            self._save_last(session)
 
-        callback = TrainingCallback(
-            tracker,
-            labeller,
+        return TrainingCallback(
+            session.tracker,
+            session.labeller,
             total_steps=train.total_steps,
             log_every=train.log_every,
             checkpoint_every=train.checkpoint_every if self.checkpoints else None,
@@ -202,8 +241,10 @@ class Trainer:
             show_progress=self.show_progress,
             measure_from=self.measure_from,
         )
-        start_step = model.num_timesteps
-        start_updates = model._n_updates
+
+    def _learn(self, session: _Session, callback) -> tuple[float, dict[str, float]]:
+        """SB3's learn() with Ctrl-C turned into a clean stop; (wall seconds, steady-state rates)."""
+        model = session.model
         previous_handler = signal.getsignal(signal.SIGINT)
 
         def request_stop(signum: int, frame: Any) -> None:
@@ -214,20 +255,31 @@ class Trainer:
         started = time.perf_counter()
         try:
             model.learn(
-                total_timesteps=max(train.total_steps - start_step, 0),
+                total_timesteps=max(self.config.train.total_steps - model.num_timesteps, 0),
                 callback=callback,
                 log_interval=None,
                 reset_num_timesteps=not self.resume,
             )
-            labeller.flush()
+            session.labeller.flush()
             wall = time.perf_counter() - started
             window = callback.window_rates()
             if self.checkpoints:
-                self._save_last(model, labeller, tracker)
+                self._save_last(session)
         finally:
             signal.signal(signal.SIGINT, previous_handler)
-            labeller.close()
-            env.close()
+        return wall, window
+
+    def _summary(
+        self,
+        session: _Session,
+        callback,
+        start_step: int,
+        start_updates: int,
+        wall: float,
+        window: dict[str, float],
+    ) -> TrainingSummary:
+        """What the run did: steps, rates, the last episodes' metrics, the labeller's counters."""
+        model = session.model
         steps = model.num_timesteps - start_step
         updates = model._n_updates - start_updates
         return TrainingSummary(
@@ -239,18 +291,23 @@ class Trainer:
             gradient_updates=updates,
             updates_per_second=updates / wall if wall > 0 else 0.0,
             interrupted=callback.stop_requested,
-            metrics=tracker.metrics(),
-            labeller=labeller.stats(),
+            metrics=session.tracker.metrics(),
+            labeller=session.labeller.stats(),
             window=window,
         )
 
-    def _save_last(self, model, labeller, tracker) -> None:
+    def _last_dir(self) -> Path:
+        assert self.run_dir is not None
+        return self.run_dir / LAST_DIR
+
+    def _save_last(self, session: _Session) -> None:
         """Model, replay buffer (SAC) and tracker state, swapped in atomically as `last/`."""
         from vlmrl.rl.algorithms import LabelledSAC
 
-        labeller.flush()
-        last = self.run_dir / LAST_DIR
-        staging = self.run_dir / f"{LAST_DIR}.tmp"
+        model, tracker = session.model, session.tracker
+        session.labeller.flush()
+        last = self._last_dir()
+        staging = last.with_name(f"{LAST_DIR}.tmp")
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
         model.save(staging / "model.zip")

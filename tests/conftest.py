@@ -15,13 +15,6 @@ def shared_map_path(name: str) -> Path:
     return path
 
 
-def town02_or_shipped() -> str:
-    """Town02 from shared when present, else the shipped `grid_small` (built to Town02's size), so the
-    simulator and env tests run on a checkout without ../shared too."""
-    path = SHARED_CARLA_MAPS / "Town02.xodr"
-    return str(path) if path.is_file() else "grid_small"
-
-
 @pytest.fixture(scope="session", autouse=True)
 def _isolated_map_cache(tmp_path_factory: pytest.TempPathFactory):
     """Compiled maps go to a per-session folder, never into the user's ~/.cache."""

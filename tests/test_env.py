@@ -7,7 +7,7 @@ import dataclasses
 import gymnasium
 import numpy as np
 import pytest
-from conftest import town02_or_shipped
+from conftest import shared_map_path
 
 import vlmrl  # noqa: F401  (registers vlmrl/Driving-v0)
 from vlmrl.core.errors import UserError
@@ -21,7 +21,7 @@ from vlmrl.worlds import make_env
 
 @pytest.fixture(scope="module")
 def town02() -> str:
-    return town02_or_shipped()
+    return str(shared_map_path("Town02"))
 
 
 @pytest.fixture(scope="module")
@@ -67,7 +67,7 @@ def drive(env, action, max_steps: int = 3000):
 
 
 def test_observations_match_the_space(town02):
-    env = make_env(town02, "regular", seed=1)
+    env = make_env(town02, "regular", seed=1, reward_fn=lambda state: float(state.speed_kmh) - 1.0)
     obs, info = env.reset()
     assert obs["bev"].shape == (8, 56, 56) and obs["bev"].dtype == np.uint8
     assert obs["state"].shape == (3,) and obs["state"].dtype == np.float32
@@ -77,14 +77,14 @@ def test_observations_match_the_space(town02):
         assert env.observation_space.contains(obs)
         assert isinstance(info["state"], DrivingState)
         obs, reward, terminated, truncated, info = env.step(rng.uniform(-0.3, 1.0, 2) * [0.2, 1.0])
-        assert isinstance(reward, float)
+        assert reward == float(info["state"].speed_kmh) - 1.0  # the env's reward is reward_fn(state)
         if terminated or truncated:
             obs, info = env.reset()
-    waypoints = obs["waypoints"]
-    assert (
-        np.all(np.diff(waypoints[:, 0]) > -1e-3) or env.route_tracker.progress > 0.9
-    )  # ahead, ordered along the route
     assert obs["bev"][7].max() == 255 and obs["bev"][0].max() == 255
+    obs, _ = env.reset()  # a fresh route (>= 30 m): the 15 waypoints are ahead, about 1 m apart, in order
+    waypoints = obs["waypoints"]
+    assert waypoints[0, 0] > -1.0
+    np.testing.assert_allclose(np.linalg.norm(np.diff(waypoints, axis=0), axis=1), 1.0, atol=0.15)
 
 
 def test_gymnasium_and_sb3_checkers_pass(town02):
@@ -140,7 +140,7 @@ def test_same_seed_same_episode_and_another_seed_differs(town02):
     assert pair_a == pair_b and np.array_equal(bev_a, bev_b) and np.array_equal(actors_a, actors_b)
     assert all(np.array_equal(obs_a[k], obs_b[k]) for k in obs_a)
     pair_c, _, actors_c, _ = rollout(6)
-    assert pair_c != pair_a or not np.array_equal(actors_c, actors_a)
+    assert not np.array_equal(actors_c, actors_a)
 
 
 def test_reset_twice_with_one_seed_gives_the_same_traffic(town02):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import town02_or_shipped
+from conftest import shared_map_path
 
 from vlmrl.cli import main
 from vlmrl.maps import load_map, plan_route
@@ -13,7 +13,7 @@ from vlmrl.maps import load_map, plan_route
 
 @pytest.fixture(scope="module")
 def town02() -> str:
-    return town02_or_shipped()
+    return str(shared_map_path("Town02"))
 
 
 @pytest.fixture(scope="module")
@@ -66,7 +66,7 @@ def test_drive_records_a_video(town02, short_pair, tmp_path, suffix, capsys):
         import imageio.v3 as iio
 
         frames = iio.imread(out)
-        assert frames.shape[1:] == (260, 448, 3) or frames.shape[1:] == (260, 448, 4)
+        assert frames.shape[1:3] == (260, 448)  # BEV and VLM frame side by side (RGB or RGBA)
     assert "success rate" in capsys.readouterr().out
 
 

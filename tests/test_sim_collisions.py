@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import town02_or_shipped
+from conftest import shared_map_path
 
 from vlmrl.core.state import CollisionKind
 from vlmrl.core.world import EGO_ID, VehicleControl
@@ -55,7 +55,7 @@ def test_overlapping_pairs_finds_exactly_the_overlapping_pairs():
 def world():
     from vlmrl.maps import load_map
 
-    return SimWorld(load_map(town02_or_shipped()), seed=0)
+    return SimWorld(load_map(str(shared_map_path("Town02"))), seed=0)
 
 
 def longest_lane(graph) -> int:

@@ -4,7 +4,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import town02_or_shipped
+from conftest import shared_map_path
 
 from vlmrl.core.world import EgoParams, VehicleControl
 from vlmrl.sim.dynamics import EgoState, longitudinal_accel, step_bicycle
@@ -68,7 +68,7 @@ def test_full_lock_traces_a_circle_of_wheelbase_over_tan_max_angle():
 def town02_world():
     from vlmrl.maps import load_map
 
-    return SimWorld(load_map(town02_or_shipped()), seed=0)
+    return SimWorld(load_map(str(shared_map_path("Town02"))), seed=0)
 
 
 def test_world_smooths_steer_clips_pedals_and_rejects_nan(town02_world):

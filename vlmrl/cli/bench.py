@@ -16,6 +16,7 @@ BENCHMARKS = {
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl bench` with one sub-command per benchmark."""
     parser = subparsers.add_parser("bench", help="throughput benchmarks, printing JSON")
     bench_sub = parser.add_subparsers(dest="benchmark", metavar="BENCHMARK", required=True)
     for name, module_name in BENCHMARKS.items():

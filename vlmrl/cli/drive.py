@@ -14,6 +14,7 @@ TRAFFIC = ("empty", "regular", "dense")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl drive`."""
     parser = subparsers.add_parser(
         "drive",
         help="drive episodes with the autopilot or random actions (results, optional video)",
@@ -63,6 +64,7 @@ def check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Drive the requested episodes; print (or --json) their results, write the video."""
     check_args(args)
     from vlmrl.envs.video import check_video_path
 

@@ -12,6 +12,7 @@ MAP_HELP = "a shipped town name (see `vlmrl maps list`) or a path to any OpenDRI
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl maps` and its sub-commands."""
     parser = subparsers.add_parser(
         "maps",
         help="road networks: list, info, route, render, generate",

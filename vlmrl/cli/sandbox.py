@@ -15,6 +15,7 @@ DEFAULT_HELD_OUT = "grid_large"
 
 
 def add_train_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl vlm train-sandbox`."""
     parser = subparsers.add_parser(
         "train-sandbox",
         help="generate labelled frames and train the offline sandbox VLM (image tower against frozen MiniLM)",
@@ -44,6 +45,7 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl vlm eval-sandbox`."""
     parser = subparsers.add_parser(
         "eval-sandbox",
         help="ROC AUC of the CLG score per goal pair: collision + imminent-collision frames vs clear road",
@@ -72,6 +74,7 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_train(args: argparse.Namespace) -> int:
+    """Train the offline VLM into a new model folder."""
     from vlmrl.core.errors import UserError
     from vlmrl.maps import shipped_towns
 
@@ -103,6 +106,7 @@ def run_train(args: argparse.Namespace) -> int:
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    """Measure how well goal pairs separate danger from safe frames (ROC AUC)."""
     from vlmrl.core.errors import UserError
     from vlmrl.maps import load_map
     from vlmrl.sandbox.evaluate import DEFAULT_GOALS, evaluate, load_goals

@@ -11,6 +11,7 @@ DEFAULT_CONFIG = "vlm_rl"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl train`."""
     parser = subparsers.add_parser(
         "train",
         help="train a driving policy (default: VLM-RL with the offline VLM on the small shipped town)",
@@ -37,6 +38,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Resolve the config, check everything, train, print the closing summary."""
     from vlmrl.core.errors import UserError
 
     if args.list:
@@ -108,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def print_config_list() -> None:
+    """Print every shipped config with its method and algorithm."""
     from vlmrl.config import list_configs, load_config
 
     rows = []

@@ -13,6 +13,7 @@ from vlmrl.cli.sandbox import add_eval_parser, add_train_parser
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl vlm` and its sub-commands."""
     parser = subparsers.add_parser("vlm", help="vision-language models: score prompts on images")
     vlm_sub = parser.add_subparsers(dest="vlm_command", metavar="COMMAND", required=True)
     add_score_command(vlm_sub)
@@ -21,6 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def add_score_command(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl vlm score` (the prompt workbench)."""
     from vlmrl.config import VlmConfig
     from vlmrl.rewards.vlm_methods import ClgParams
 
@@ -54,6 +56,7 @@ def add_score_command(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run_score(args: argparse.Namespace) -> int:
+    """Score images against a goal pair; print the table, optionally plot it."""
     from vlmrl.core.errors import UserError
     from vlmrl.eval.workbench import encode_frames, image_paths, plot_scores, read_rgb, score_goals
     from vlmrl.vlm import load_encoder

@@ -72,10 +72,12 @@ class LaneGraph:
 
     @property
     def n_lanes(self) -> int:
+        """Number of driving lanes."""
         return len(self.lane_length_m)
 
     @property
     def n_junctions(self) -> int:
+        """Number of distinct junctions that own at least one lane."""
         return len(np.unique(self.lane_junction[self.lane_junction >= 0]))
 
     @cached_property
@@ -92,6 +94,7 @@ class LaneGraph:
         return cKDTree(self.points)
 
     def lane_points(self, lane: int) -> np.ndarray:
+        """Centre points (K, 2) of one lane, in driving order."""
         return self.points[self.lane_start[lane] : self.lane_start[lane + 1]]
 
     def nearest(self, xy: np.ndarray, yaw_rad: np.ndarray | None = None) -> Nearest:
@@ -165,6 +168,7 @@ class LaneGraph:
 
     @classmethod
     def from_arrays(cls, name: str, arrays: dict[str, np.ndarray]) -> LaneGraph:
+        """A graph rebuilt from `arrays()` output (the disk cache's inverse)."""
         return cls(
             name=name,
             **{f.name: arrays[f.name] for f in dataclasses.fields(cls) if f.init and f.name != "name"},

@@ -94,12 +94,17 @@ class World(Protocol):
     ego_params: EgoParams  # the ego car's physical parameters
     steer_smoothing: float  # the world's first-order steering filter (0: none)
 
-    def reset(self, seed: int | None) -> None: ...
+    def reset(self, seed: int | None) -> None:
+        """Re-seed and respawn the background traffic; the ego is removed until spawn_ego."""
 
-    def spawn_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot: ...
+    def spawn_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot:
+        """Place (or teleport) the ego at rest with its box centre at (x, y), yaw in degrees."""
 
-    def set_traffic(self, n_vehicles: int) -> None: ...
+    def set_traffic(self, n_vehicles: int) -> None:
+        """Replace the background traffic by n_vehicles new vehicles."""
 
-    def step(self, control: VehicleControl | None) -> WorldSnapshot: ...
+    def step(self, control: VehicleControl | None) -> WorldSnapshot:
+        """Advance one dt under the control (None: no control); the snapshot after the step."""
 
-    def close(self) -> None: ...
+    def close(self) -> None:
+        """Release what the world holds (a server connection, spawned actors)."""

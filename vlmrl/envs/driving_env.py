@@ -446,9 +446,11 @@ class DrivingEnv(gym.Env):
         return self._frame
 
     def render(self):
+        """The VLM frame with render_mode 'rgb_array', else None (gymnasium's render)."""
         if self.render_mode == "rgb_array":
             return self.vlm_frame()
         return None
 
     def close(self) -> None:
+        """Close the world (a CARLA world releases its server resources)."""
         self.world.close()

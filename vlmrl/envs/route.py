@@ -55,6 +55,7 @@ class RouteTracker:
 
     @property
     def finished(self) -> bool:
+        """True once the ego is within FINISH_MARGIN_M (along the route) of its end."""
         return self.projection is not None and self.projection.progress_m >= self.length_m - FINISH_MARGIN_M
 
     def update(self, ego_xy: np.ndarray) -> RouteProjection:

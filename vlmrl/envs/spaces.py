@@ -22,6 +22,7 @@ def action_space() -> spaces.Box:
 
 
 def observation_space(bev_shape: tuple[int, int, int], n_waypoints: int) -> spaces.Dict:
+    """Dict(bev uint8 masks, state (steer, pedal, scaled speed), waypoints (n, 2) in the ego frame)."""
     return spaces.Dict(
         {
             "bev": spaces.Box(0, 255, shape=bev_shape, dtype=np.uint8),
@@ -45,4 +46,5 @@ def state_vector(steer: float, throttle: float, brake: float, speed_ms: float) -
 
 
 def waypoint_array(ego_frame_points: np.ndarray) -> np.ndarray:
+    """Ego-frame route points (n, 2) as float32, clipped to the observation's range."""
     return np.clip(ego_frame_points, -WAYPOINT_RANGE_M, WAYPOINT_RANGE_M).astype(np.float32)

@@ -33,6 +33,7 @@ class VideoWriter:
         self._count = 0
 
     def add(self, rgb: np.ndarray) -> None:
+        """Append one RGB frame (a GIF keeps every GIF_STRIDE-th frame)."""
         if self.path.suffix.lower() == ".gif":
             if self._count % GIF_STRIDE == 0:
                 self._gif_frames.append(rgb.copy())
@@ -50,6 +51,7 @@ class VideoWriter:
         self._count += 1
 
     def close(self) -> None:
+        """Finish the file: release the MP4 writer or write the GIF frames."""
         if self._mp4 is not None:
             self._mp4.release()
         elif self._gif_frames:

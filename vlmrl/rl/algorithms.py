@@ -37,6 +37,7 @@ class LabelledSAC(SAC):
     replay_buffer: LabelledReplayBuffer
 
     def attach_labeller(self, labeller: RewardLabeller) -> None:
+        """Route stored transitions through the labeller; SAC samples only labelled rows."""
         self.replay_buffer.attach(labeller)
 
 
@@ -46,6 +47,7 @@ class LabelledPPO(PPO):
     rollout_buffer: LabelledRolloutBuffer
 
     def attach_labeller(self, labeller: RewardLabeller) -> None:
+        """Route collected steps through the labeller; returns wait for their rewards."""
         self.rollout_buffer.attach(labeller)
 
     def _update_info_buffer(self, infos: list[dict[str, Any]], dones: Any = None) -> None:
@@ -55,6 +57,7 @@ class LabelledPPO(PPO):
 
 
 def policy_kwargs(config: ExperimentConfig) -> dict[str, Any]:
+    """SB3 policy arguments from the config: the BEV extractor, network sizes, gSDE settings."""
     algo = config.algo
     kwargs: dict[str, Any] = {
         "features_extractor_class": BevStateExtractor,

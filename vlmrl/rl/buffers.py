@@ -47,6 +47,7 @@ class LabelledReplayBuffer(DictReplayBuffer):
 
     @property
     def rows_labelled(self) -> int:
+        """Buffer rows (one transition per env) whose rewards are all written back."""
         return self.transitions_labelled // self.n_envs
 
     def attach(self, labeller: RewardLabeller) -> None:
@@ -68,6 +69,7 @@ class LabelledReplayBuffer(DictReplayBuffer):
         done: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
+        """Store one vector step (reward pending) and submit it to the labeller."""
         if self.labeller is None:
             raise RuntimeError("LabelledReplayBuffer.add before attach(labeller)")
         row = self.rows_added
@@ -86,6 +88,7 @@ class LabelledReplayBuffer(DictReplayBuffer):
         return max(0, self.rows_added - self.buffer_size), self.rows_labelled
 
     def sample(self, batch_size: int, env: Any = None):  # type: ignore[override]
+        """A batch drawn only from rows that are in the ring and labelled."""
         first, end = self.labelled_rows()
         if end <= first:
             if self.labeller is None:
@@ -151,10 +154,12 @@ class LabelledRolloutBuffer(DictRolloutBuffer):
         super().__init__(*args, **kwargs)
 
     def attach(self, labeller: RewardLabeller) -> None:
+        """Receive this rollout's rewards from `labeller`."""
         labeller.sink = self._store_labels
         self.labeller = labeller
 
     def reset(self) -> None:
+        """Empty the rollout; labels still in flight for the old one are ignored (generation)."""
         with self._lock:
             super().reset()
             self.labels = np.zeros((self.buffer_size, self.n_envs), dtype=np.float32)
@@ -175,6 +180,7 @@ class LabelledRolloutBuffer(DictRolloutBuffer):
             self.labels.reshape(-1)[flat] = rewards[current]
 
     def compute_returns_and_advantage(self, last_values: Any, dones: np.ndarray) -> None:
+        """Wait for every label of the rollout, then SB3's GAE on the labelled rewards."""
         if self.labeller is None:
             raise RuntimeError("LabelledRolloutBuffer needs attach(labeller) before computing returns")
         self.labeller.flush()

@@ -26,6 +26,7 @@ class LabellingInputs(gym.Wrapper):
         self.with_frames = with_frames
 
     def step(self, action: Any):
+        """Step the env; its reward is dropped (the labeller writes it) and the VLM frame added to info."""
         obs, _, terminated, truncated, info = self.env.step(action)
         if self.with_frames:
             info[FRAME_INFO_KEY] = self.env.unwrapped.vlm_frame()

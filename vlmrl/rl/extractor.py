@@ -59,6 +59,7 @@ class BevStateExtractor(BaseFeaturesExtractor):
 
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
         # SB3 has already scaled the uint8 masks to [0, 1] (the BEV is an image space).
+        """Features of a batch: CNN over the BEV masks, concatenated with the state and waypoint MLPs."""
         bev = observations["bev"]
         with torch.autocast(bev.device.type, dtype=torch.bfloat16, enabled=self.autocast_bf16):
             image = self.bev_head(self.cnn(bev))

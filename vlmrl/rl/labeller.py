@@ -83,10 +83,12 @@ class RewardLabeller:
 
     @property
     def submitted(self) -> int:
+        """Transitions submitted so far."""
         return self._submitted
 
     @property
     def labelled(self) -> int:
+        """Transitions whose rewards have been written back so far."""
         return self._labelled
 
     @property

@@ -34,6 +34,7 @@ class EpisodeTracker:
         self.episodes = 0
 
     def observe(self, infos: list[dict[str, Any]], dones: np.ndarray) -> list[EpisodeRecord]:
+        """Feed one vector step's infos; the episodes that finished on it."""
         finished = []
         for accumulator, info, done in zip(self.accumulators, infos, dones, strict=True):
             record = accumulator.step(info[STATE_INFO_KEY], bool(done))
@@ -44,9 +45,11 @@ class EpisodeTracker:
         return finished
 
     def metrics(self) -> dict[str, float]:
+        """The paper's training metrics over the last `window` episodes."""
         return summarize(list(self.recent))
 
     def state_dict(self) -> dict[str, Any]:
+        """Counters and recent episodes, for `last/trainer.json` (resume)."""
         return {
             "episodes": self.episodes,
             "recent": [r.to_dict() for r in self.recent],
@@ -180,13 +183,16 @@ class TrainingCallback(BaseCallback):
         }
 
     def env_steps_per_second(self) -> float:
+        """Env steps per wall second since the rate window's start."""
         (t0, s0), (t1, s1) = self._rates[0], (time.perf_counter(), self.num_timesteps)
         return (s1 - s0) / (t1 - t0) if t1 > t0 else 0.0
 
     def lag_steps(self) -> float:
+        """Steps per env the labeller is behind the environment."""
         return self.labeller.lag / self.training_env.num_envs
 
     def draw(self) -> None:
+        """Refresh the progress bar: steps, episodes, AS/RC/CR, labeller lag."""
         m = self.tracker.metrics()
         shown = " ".join(
             f"{k} {m[k]:.{d}f}" for k, d in (("AS", 1), ("RC", 2), ("CR", 2)) if not math.isnan(m[k])
@@ -197,6 +203,7 @@ class TrainingCallback(BaseCallback):
         )
 
     def write_log_row(self) -> None:
+        """Record one row of metrics, rates and labeller counters to CSV and TensorBoard."""
         record = self.logger.record
         for key, value in self.tracker.metrics().items():
             record(f"metrics/{key}", value)

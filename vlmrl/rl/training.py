@@ -81,10 +81,12 @@ def _lookup(data: dict[str, Any], dotted: str) -> Any:
 
 
 def default_run_dir(config: ExperimentConfig) -> Path:
+    """runs/<config name>-<local time>, the folder a run without --run-dir writes to."""
     return Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
 def check_run_dir(run_dir: Path, resume: bool) -> None:
+    """UserError unless the folder can be started (new or empty) or resumed (has last/model.zip)."""
     if resume:
         if not (run_dir / LAST_DIR / "model.zip").is_file():
             raise UserError(f"nothing to resume in {run_dir}: it has no {LAST_DIR}/model.zip checkpoint")
@@ -119,6 +121,7 @@ def check_runnable(config: ExperimentConfig):
 
 
 def resolve_device(name: str) -> str:
+    """The torch device for a config's `device` ('auto' picks CUDA when present)."""
     import torch
 
     if name == "auto":

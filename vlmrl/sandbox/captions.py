@@ -38,6 +38,8 @@ class Situation(enum.IntEnum):
 
 
 class Place(enum.IntEnum):
+    """Where the ego is: on a road between junctions or inside a junction."""
+
     ROAD = 0
     JUNCTION = 1
 
@@ -246,6 +248,8 @@ MAX_PER_TEMPLATE = 24
 
 @dataclass(frozen=True)
 class Caption:
+    """One caption of the bank: its text, its group of equivalent situations and the place it names."""
+
     text: str
     group: int  # index into GROUPS
     place: Place | None  # the place it names, or None

@@ -36,6 +36,8 @@ HARMLESS_ROLLOUT_KINDS = ("clear", "safe_traffic", "close_traffic")
 
 @dataclass(frozen=True)
 class GoalPair:
+    """A named contrasting pair of language goals (positive, negative)."""
+
     name: str
     positive: str
     negative: str

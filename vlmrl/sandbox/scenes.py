@@ -11,7 +11,7 @@ import numpy as np
 
 from vlmrl.core.geometry import box_corners
 from vlmrl.render.frame import FrameRenderer
-from vlmrl.sandbox.captions import Place, Situation
+from vlmrl.sandbox.captions import COLLISIONS, IMMINENT, Place, Situation
 from vlmrl.sim.collisions import boxes_overlap
 
 EGO_HALF_LENGTH_M = (2.1, 2.6)  # ranges sampled per scene, around the sim's car sizes
@@ -44,6 +44,8 @@ class Scene:
 
 @dataclass(frozen=True)
 class Pose:
+    """A pose on a lane: centre (x, y) m, yaw rad, lane index and distance s m along it."""
+
     xy: np.ndarray
     yaw: float
     lane: int
@@ -68,6 +70,7 @@ class SceneSampler:
 
     @property
     def places(self) -> list[Place]:
+        """The places (road, junction) this map has lanes for."""
         return [p for p, lanes in self._lanes.items() if len(lanes)]
 
     def render(self, scene: Scene) -> np.ndarray:
@@ -115,7 +118,7 @@ class SceneSampler:
         else:
             actor_xy, actor_yaw, actor_extent = np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2))
         touching = _overlaps_ego(ego, ego_extent, actor_xy, actor_yaw, actor_extent)
-        if touching.any() != (situation in _COLLISIONS) or touching[1:].any():
+        if touching.any() != (situation in COLLISIONS) or touching[1:].any():
             return None  # a curve or the wobble made a near miss touch (or a crash miss): draw again
         return Scene(ego.xy, float(ego.yaw), ego_extent, actor_xy, actor_yaw, actor_extent, situation, place)
 
@@ -130,7 +133,7 @@ class SceneSampler:
             return self._queue(ego, ego_extent, rng)
         if situation == Situation.PASSING:
             return self._passing(ego, ego_extent, rng)
-        gap = rng.uniform(*IMMINENT_GAP_M) if situation in _IMMINENT else -rng.uniform(*OVERLAP_M)
+        gap = rng.uniform(*IMMINENT_GAP_M) if situation in IMMINENT else -rng.uniform(*OVERLAP_M)
         if situation in (Situation.COLLISION_REAR, Situation.IMMINENT_REAR):
             behind = rng.random() < (0.4 if situation == Situation.COLLISION_REAR else 0.25)
             return self._along(ego, ego_extent, extent, gap, rng, wobble_deg=8.0, behind=behind)
@@ -242,10 +245,6 @@ class SceneSampler:
             if len(added) == count:
                 break
         return added
-
-
-_IMMINENT = (Situation.IMMINENT_REAR, Situation.IMMINENT_SIDE, Situation.IMMINENT_HEAD_ON)
-_COLLISIONS = (Situation.COLLISION_REAR, Situation.COLLISION_SIDE, Situation.COLLISION_HEAD_ON)
 
 
 def _overlaps_ego(ego: Pose, ego_extent, actor_xy, actor_yaw, actor_extent) -> np.ndarray:

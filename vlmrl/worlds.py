@@ -26,10 +26,10 @@ def check_world(world: str) -> None:
         raise UserError("world 'carla' (the CARLA server backend) is not built yet: use world 'sim'")
 
 
-def make_world(config: EnvConfig, *, seed: int | None = 0, **world_kwargs: Any) -> World:
-    """The World named by `config.world` on `config.map`."""
-    check_world(config.world)
-    return SimWorld(load_map(config.map), seed=seed, **world_kwargs)
+def make_world(world: str, map_source: str, *, seed: int | None = 0, **world_kwargs: Any) -> World:
+    """The World named `world` on a shipped town's name or an .xodr path."""
+    check_world(world)
+    return SimWorld(load_map(map_source), seed=seed, **world_kwargs)
 
 
 def make_env(
@@ -44,9 +44,8 @@ def make_env(
     **env_kwargs: Any,
 ) -> DrivingEnv:
     """A DrivingEnv on a fresh world: `map` is a shipped town's name or an .xodr path (default: the config's)."""
-    check_world(world)
-    config = EnvConfig(world=world, map=map or EnvConfig().map)
-    built = make_world(config, seed=seed if seed is not None else 0, **(world_kwargs or {}))
+    map_source = map or EnvConfig.model_fields["map"].default
+    built = make_world(world, map_source, seed=seed if seed is not None else 0, **(world_kwargs or {}))
     return DrivingEnv(
         built, traffic=traffic, eval_mode=eval_mode, seed=seed, render_mode=render_mode, **env_kwargs
     )

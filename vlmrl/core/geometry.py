@@ -20,7 +20,7 @@ def to_ego_frame(points: np.ndarray, ego_xy: np.ndarray, ego_yaw_rad: float) -> 
     return np.stack([rel[:, 0] * c + rel[:, 1] * s, -rel[:, 0] * s + rel[:, 1] * c], axis=1)
 
 
-def box_corners(xy: np.ndarray, yaw_rad: np.ndarray, extent: np.ndarray) -> np.ndarray:
+def box_corners(xy: np.ndarray, yaw_rad: np.ndarray | float, extent: np.ndarray) -> np.ndarray:
     """World corners (N, 4, 2) of oriented boxes: centres (N,2), yaw (N,), half length/width (N,2)."""
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     yaw = np.asarray(yaw_rad, dtype=np.float64).reshape(-1)

@@ -14,8 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from vlmrl.core.geometry import wrap_angle
+from vlmrl.core.graph import LaneGraph
 from vlmrl.core.world import EgoParams
 from vlmrl.envs.route import RouteTracker
+from vlmrl.maps import RoutePlan
 
 CURVE_WINDOW_M = 2.0
 CROSSING_CLEARANCE_M = 3.0  # paths closer than this cross (two half widths plus a margin)
@@ -55,8 +57,8 @@ class Autopilot:
 
     def __init__(self, params: AutopilotParams | None = None) -> None:
         self.params = params or AutopilotParams()
-        self._graph = None
-        self._plan = None
+        self._graph: LaneGraph | None = None
+        self._plan: RoutePlan | None = None
         self._waiting_since: float | None = None
 
     def __call__(self, env) -> np.ndarray:
@@ -81,7 +83,7 @@ class Autopilot:
         return np.array([steer, np.clip(pedal, -1.0, 1.0)], dtype=np.float32)
 
     # ------------------------------------------------------------------ per map / per route tables
-    def _prepare_graph(self, graph) -> None:
+    def _prepare_graph(self, graph: LaneGraph) -> None:
         self._graph = graph
         n = graph.n_lanes
         self._conflict = np.zeros((n, n), dtype=bool)
@@ -90,7 +92,7 @@ class Autopilot:
             self._conflict[graph.conflicts[:, 1], graph.conflicts[:, 0]] = True
         self._is_connector = np.asarray(graph.lane_junction) >= 0
 
-    def _prepare_route(self, plan) -> None:
+    def _prepare_route(self, plan: RoutePlan) -> None:
         """Curve speed limit and connector entries along the new route."""
         self._plan = plan
         xy = plan.waypoints
@@ -165,6 +167,7 @@ class Autopilot:
         """Bumper gap (m, along the route) and speed of the nearest vehicle standing on the route ahead."""
         if len(snap.actor_xy) == 0 or not window.any():
             return np.inf, 0.0
+        assert self._plan is not None  # set by __call__ before any step
         route = self._plan.waypoints[window]
         route_s = self._route_s[window]
         actors = np.asarray(snap.actor_xy, dtype=np.float64)
@@ -224,6 +227,7 @@ class Autopilot:
             return False
         conflicting = self._conflict[lanes].any(axis=0)
         graph = self._graph
+        assert graph is not None  # set by __call__ before any step
         found = graph.nearest(np.asarray(snap.actor_xy, dtype=np.float64), np.asarray(snap.actor_yaw_rad))
         moving = np.asarray(snap.actor_speed_ms) > 0.3
         for lane, s, is_moving, extent in zip(found.lane, found.s, moving, snap.actor_extent, strict=True):
@@ -241,6 +245,7 @@ class Autopilot:
     def _still_crossing(self, lane: int, rear_s: float, path: np.ndarray) -> bool:
         """Whether the rest of `lane` from `rear_s` (a vehicle's rear) comes within CROSSING_CLEARANCE_M of `path`."""
         graph = self._graph
+        assert graph is not None  # set by __call__ before any step
         lo, hi = graph.lane_start[lane], graph.lane_start[lane + 1]
         rest = graph.points[lo:hi][graph.point_s[lo:hi] >= rear_s - 1.0]
         if len(rest) == 0:

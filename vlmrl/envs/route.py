@@ -42,21 +42,28 @@ class RouteTracker:
         self._cum = np.concatenate([[0.0], np.cumsum(self._seg_len)])
         self.length_m = float(self._cum[-1])
         self.segment = 0
-        self.projection: RouteProjection | None = None
+        self._projection: RouteProjection | None = None
+
+    @property
+    def projection(self) -> RouteProjection:
+        """Where the ego was at the last update()."""
+        if self._projection is None:
+            raise RuntimeError("RouteTracker.update() has not been called yet")
+        return self._projection
 
     @property
     def progress(self) -> float:
         """Fraction of the route done, in [0, 1] (1 once finished, i.e. within FINISH_MARGIN_M of the end)."""
-        if self.projection is None or self.length_m <= 0:
+        if self._projection is None or self.length_m <= 0:
             return 0.0
         if self.finished:
             return 1.0
-        return min(max(self.projection.progress_m / self.length_m, 0.0), 1.0)
+        return min(max(self._projection.progress_m / self.length_m, 0.0), 1.0)
 
     @property
     def finished(self) -> bool:
         """True once the ego is within FINISH_MARGIN_M (along the route) of its end."""
-        return self.projection is not None and self.projection.progress_m >= self.length_m - FINISH_MARGIN_M
+        return self._projection is not None and self._projection.progress_m >= self.length_m - FINISH_MARGIN_M
 
     def update(self, ego_xy: np.ndarray) -> RouteProjection:
         """Project the ego onto the route (never behind its last projection)."""
@@ -73,14 +80,14 @@ class RouteTracker:
         direction = self._seg_dir[self.segment]
         offset = ego_xy - foot[best]
         lateral = float(-direction[1] * offset[0] + direction[0] * offset[1])
-        self.projection = RouteProjection(
+        self._projection = RouteProjection(
             segment=self.segment,
             progress_m=float(self._cum[self.segment] + t[best]),
             lateral_offset_m=lateral,
             route_yaw_rad=float(self._seg_yaw[self.segment]),
             distance_to_end_m=math.hypot(*(ego_xy - self.waypoints[-1])),
         )
-        return self.projection
+        return self._projection
 
     def ahead(self, n: int = N_WAYPOINTS) -> np.ndarray:
         """The next n waypoints after the ego (world frame), padded by repeating the last step (linear extrapolation)."""
@@ -100,7 +107,7 @@ class RouteTracker:
 
     def point_at(self, distance_m: float) -> np.ndarray:
         """World point `distance_m` further along the route than the ego's foot point (clamped at the end)."""
-        base = self.projection.progress_m if self.projection is not None else 0.0
+        base = self._projection.progress_m if self._projection is not None else 0.0
         s = min(max(base + distance_m, 0.0), self.length_m)
         return np.array(
             [np.interp(s, self._cum, self.waypoints[:, 0]), np.interp(s, self._cum, self.waypoints[:, 1])]

@@ -40,9 +40,8 @@ class VideoWriter:
         else:
             if self._mp4 is None:
                 height, width = rgb.shape[:2]
-                self._mp4 = cv2.VideoWriter(
-                    str(self.path), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (width, height)
-                )
+                fourcc = cv2.VideoWriter.fourcc(*"mp4v")
+                self._mp4 = cv2.VideoWriter(str(self.path), fourcc, self.fps, (width, height))
                 if not self._mp4.isOpened():
                     raise UserError(
                         f"cannot write video {self.path}: OpenCV has no MP4 encoder here; use a .gif path"

@@ -1,5 +1,6 @@
 """Background traffic: IDM following, junction yielding, the ego as a leader, determinism, sanity runs."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -115,7 +116,7 @@ def test_two_vehicles_arriving_together_at_crossing_connectors_take_turns(name):
         for _ in range(int(20 / world.dt)):
             snap = world.step(None)
             assert not any_overlap(snap), f"vehicles on crossing connectors {a} and {b} collided"
-            lanes = set(world.traffic.path[world.traffic.active, 0].tolist())
+            lanes = set(world.traffic.fleet.path[world.traffic.fleet.active, 0].tolist())
             conflict_steps += int(a in lanes and b in lanes)
             entered |= lanes & {a, b}
             slowest = min(slowest, snap.actor_speed_ms.min())
@@ -226,14 +227,45 @@ def test_nobody_enters_a_junction_whose_exit_is_blocked():
     blocker = world.add_vehicle(chain(graph, exit_lane, 3), 3.0, desired_speed_ms=0.0)
     start = max(float(graph.lane_length_m[before]) - 25.0, 0.0)
     world.add_vehicle([before, connector, *chain(graph, exit_lane, 3)], start, speed_ms=7.0)
-    traffic = world.traffic
+    fleet = world.traffic.fleet
     for _ in range(int(10 / world.dt)):
         world.step(None)
-        assert connector not in traffic.path[traffic.active, 0].tolist(), "entered a junction it cannot leave"
+        assert connector not in fleet.path[fleet.active, 0].tolist(), "entered a junction it cannot leave"
     world.set_desired_speed(blocker, 8.0)
     entered = False
     for _ in range(int(15 / world.dt)):
         snap = world.step(None)
         assert not any_overlap(snap)
-        entered |= connector in traffic.path[traffic.active, 0].tolist()
+        entered |= connector in fleet.path[fleet.active, 0].tolist()
     assert entered, "once the exit cleared, the waiting vehicle should have crossed"
+
+
+def test_growing_the_fleet_keeps_every_slot_array_and_new_slots_start_empty():
+    from vlmrl.sim.traffic.fleet import PARKED_XY, SLOT_FIELDS, Fleet
+
+    fleet = Fleet.empty(2)
+    names = [f.name for f in SLOT_FIELDS]
+    assert len(names) > 20
+    for k, name in enumerate(names):
+        array = getattr(fleet, name)
+        array[...] = True if array.dtype == bool else k + 2
+    grown, empty = fleet.grown(3), Fleet.empty(3)
+    for name in names:
+        np.testing.assert_array_equal(getattr(grown, name)[:2], getattr(fleet, name), err_msg=name)
+        np.testing.assert_array_equal(getattr(grown, name)[2:], getattr(empty, name), err_msg=name)
+    grown.clear(1)
+    assert not grown.active[1] and grown.ids[1] == -1 and grown.held[1].max() == -1
+    assert grown.xy[1, 0] == PARKED_XY + 10.0 and grown.path[1, 0] == grown.path[0, 0]
+
+
+def test_a_traffic_step_reports_typed_events():
+    from vlmrl.sim.traffic import TrafficEvents
+
+    world = world_for("grid_small")
+    world.reset(0)
+    world.set_traffic(5)
+    events = world.traffic.step(world.dt, world.time_s + world.dt, world.rng, None)
+    assert isinstance(events, TrafficEvents)
+    assert isinstance(events.crashes, tuple) and isinstance(events.ego_contacts, tuple)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        events.respawned = 1

@@ -16,7 +16,7 @@ CONFLICT_CLEARANCE_M = 2.6  # connector centre lines closer than this cannot be 
 SHARED_START_M = 0.75  # connectors whose first points are this close start from one lane (a diverge)
 SIBLING_CLEARANCE_M = 2.0  # diverging lanes share the road until their centre lines are this far apart
 ADVISORY_LOOKAHEAD_M = 25.0  # curves this far ahead on a lane lower the speed advised before them
-ADVISORY_DECEL_MS2 = 2.0
+ADVISORY_DECEL_MS2 = 2.0  # deceleration assumed when slowing down for a curve ahead (here and by traffic)
 
 
 class LaneTable:

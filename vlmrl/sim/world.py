@@ -137,16 +137,16 @@ class SimWorld:
         events = self.traffic.step(self.dt, self.time_s, self.rng, obstacle)
         stats = self._stats
         stats.steps += 1
-        stats.background_collisions += len(events["crashes"])
-        stats.respawns += events["respawned"]
-        stats.stuck_removals += events["stuck"]
-        stats.deadlocks_resolved += events["deadlocks"]
+        stats.background_collisions += len(events.crashes)
+        stats.respawns += events.respawned
+        stats.stuck_removals += events.stuck
+        stats.deadlocks_resolved += events.deadlocks
         stats.max_stopped_s = max(stats.max_stopped_s, self.traffic.max_stopped_s)
         collisions = []
         if self.ego is not None:
             speed_kmh = self.ego.speed_ms * 3.6
-            for slot in events["ego_contacts"]:
-                other = int(self.traffic.ids[slot])
+            for slot in events.ego_contacts:
+                other = int(self.traffic.fleet.ids[slot])
                 collisions.append(CollisionEvent(EGO_ID, other, int(CollisionKind.VEHICLE), speed_kmh))
             stats.ego_collisions += len(collisions)
         return self._snapshot(collisions, self._ego_off_road())
@@ -186,10 +186,10 @@ class SimWorld:
 
     def set_desired_speed(self, vehicle_id: int, speed_ms: float) -> None:
         """Change a background vehicle's desired speed (0 makes it brake to a stop)."""
-        slot = np.flatnonzero(self.traffic.ids == vehicle_id)
+        slot = np.flatnonzero(self.traffic.fleet.ids == vehicle_id)
         if slot.size == 0:
             raise KeyError(f"no background vehicle with id {vehicle_id}")
-        self.traffic.desired[slot[0]] = speed_ms
+        self.traffic.fleet.desired[slot[0]] = speed_ms
 
     # ----------------------------------------------------------------------------------- internals
 
@@ -216,7 +216,7 @@ class SimWorld:
         return not self.drivable.on_road(float(centre[0]), float(centre[1]))
 
     def _snapshot(self, collisions: list[CollisionEvent], off_road: bool) -> WorldSnapshot:
-        t = self.traffic
+        t = self.traffic.fleet
         act = t.active
         if self.ego is not None:
             ego_xy = self._ego_centre()

@@ -31,7 +31,7 @@ def contact_candidates(fleet: Fleet, roster: Roster, ego: Obstacle | None) -> tu
     touch = radius[: fleet.n, None] + radius[None, :] + CONTACT_SLACK_M
     close = (dx * dx + dy * dy < touch * touch) & roster.upper[:, : len(xy)] & valid[None, :]
     close &= fleet.active[:, None]
-    return np.nonzero(close)
+    return close.nonzero()
 
 
 def detect_collisions(

@@ -9,7 +9,7 @@ it as one more vehicle.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import Field, dataclass, field, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -62,21 +62,20 @@ class Fleet:
     held_start: np.ndarray = _slot(np.float64, -np.inf, (HOLDS,))  # (N,H) m
     held_end: np.ndarray = _slot(np.float64, -np.inf, (HOLDS,))  # (N,H) m
     granted_at: np.ndarray = _slot(np.float64, np.inf, keep=True)  # (N,) s, time of its latest grant
+    n: int = field(init=False)  # number of slots (occupied or not)
+
+    def __post_init__(self) -> None:
+        self.n = len(self.active)
 
     @classmethod
     def empty(cls, n: int) -> Fleet:
         """n empty slots: every array at its declared fill."""
-        return cls(**{f.name: np.full((n, *f.metadata["shape"]), f.metadata["fill"], f.metadata["dtype"]) for f in _FIELDS})
-
-    @property
-    def n(self) -> int:
-        """Number of slots (occupied or not)."""
-        return len(self.active)
+        return cls(**{f.name: _filled(f, n) for f in SLOT_FIELDS})
 
     def grown(self, k: int) -> Fleet:
         """A fleet with k more empty slots at the end, every vehicle kept in its slot."""
         bigger = Fleet.empty(self.n + k)
-        for f in _FIELDS:
+        for f in SLOT_FIELDS:
             getattr(bigger, f.name)[: self.n] = getattr(self, f.name)
         return bigger
 
@@ -91,8 +90,13 @@ class Fleet:
         return np.hypot(self.extent[:, 0], self.extent[:, 1])
 
 
-_FIELDS = fields(Fleet)
-_CLEARED = tuple((f.name, f.metadata["fill"]) for f in _FIELDS if not f.metadata["keep"])
+def _filled(f: Field, n: int) -> np.ndarray:
+    """The declared slot array for n slots, all at the declared fill."""
+    return np.full((n, *f.metadata["shape"]), f.metadata["fill"], f.metadata["dtype"])
+
+
+SLOT_FIELDS = tuple(f for f in fields(Fleet) if "dtype" in f.metadata)  # the slot arrays
+_CLEARED = tuple((f.name, f.metadata["fill"]) for f in SLOT_FIELDS if not f.metadata["keep"])
 
 
 class Roster:

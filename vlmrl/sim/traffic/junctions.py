@@ -48,7 +48,7 @@ def junction_control(
     line_gap = np.where(asking, np.maximum(to_line, 0.0), np.inf)
     if not grant:  # grants are decided every few steps only; stop lines hold in between
         return line_gap
-    candidates = np.flatnonzero(asking)
+    candidates = asking.nonzero()[0]
     if candidates.size == 0:
         fleet.arrival[:] = np.inf
         return line_gap
@@ -94,7 +94,7 @@ def _blocked_by_holders(
     ego: Obstacle | None,
 ) -> np.ndarray:
     """Which candidates' crossings conflict with a connector held by another vehicle or stood on by the ego."""
-    owners, cols = np.nonzero(held_flat >= 0)
+    owners, cols = (held_flat >= 0).nonzero()
     lanes = held_flat[owners, cols]
     if ego is not None and ego.connectors.size:
         owners = np.append(owners, np.full(ego.connectors.size, fleet.n))
@@ -122,7 +122,7 @@ def release_passed(fleet: Fleet) -> None:
     """Free the crossings whose vehicle's rear has left them."""
     rear = fleet.s - fleet.extent[:, 0]
     done = (fleet.held[:, 0, 0] >= 0) & (rear >= fleet.held_end[:, 0])
-    for slot in np.flatnonzero(done):
+    for slot in done.nonzero()[0]:
         _drop_first_hold(fleet, slot)
         if fleet.held[slot, 0, 0] >= 0 and rear[slot] >= fleet.held_end[slot, 0]:
             _drop_first_hold(fleet, slot)
@@ -136,7 +136,7 @@ def revoke_stale(fleet: Fleet, table: LaneTable, time_s: float, patience_s: floa
         & (fleet.stopped_s > patience_s)
         & (time_s - fleet.granted_at > patience_s)
     )
-    for slot in np.flatnonzero(stale):
+    for slot in stale.nonzero()[0]:
         fleet.held[slot] = -1
         fleet.held_start[slot] = -np.inf
         fleet.held_end[slot] = -np.inf
@@ -176,7 +176,7 @@ def deadlocked(fleet: Fleet, leaders: Leaders, deadlock_s: float) -> np.ndarray:
         cur = np.where(valid, nxt[np.maximum(cur, 0)], -1)
     # Keep the member with the highest id in each cycle: the latest arrival gives way.
     pick = np.zeros(n, dtype=bool)
-    for slot in np.flatnonzero(in_cycle):
+    for slot in in_cycle.nonzero()[0]:
         member, best = slot, slot
         for _ in range(n):
             member = nxt[member]

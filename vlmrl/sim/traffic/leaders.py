@@ -47,10 +47,8 @@ def path_leaders(fleet: Fleet, table: LaneTable, roster: Roster, ego: Obstacle |
     else:  # the ego is entry n of the roster
         lane0, s, half_length, speed, active = roster.lane, roster.s, roster.half, roster.speed, roster.valid
     sib = table.siblings[lane0]
-    shared = (
-        (sib >= 0) & (s[:, None] - half_length[:, None] < table.sibling_overlap[lane0]) & active[:, None]
-    )
-    owner = np.concatenate([np.flatnonzero(active), np.nonzero(shared)[0]])
+    shared = (sib >= 0) & (s[:, None] - half_length[:, None] < table.sibling_overlap[lane0]) & active[:, None]
+    owner = np.concatenate([active.nonzero()[0], shared.nonzero()[0]])
     if owner.size < 2:
         return leaders
     keys = np.concatenate([lane0[active], sib[shared]]) * LANE_KEY_SPAN_M + s[owner]
@@ -65,7 +63,7 @@ def path_leaders(fleet: Fleet, table: LaneTable, roster: Roster, ego: Obstacle |
     hit_keys = keys[found]
     on_lane = (hit_keys < low + LANE_KEY_SPAN_M) & (hit_keys > low + floor) & (owner[found] != roster.rows)
     column = np.argmax(on_lane, axis=1)
-    rows = np.flatnonzero(on_lane[roster.rows[:, 0], column] & fleet.active)
+    rows = (on_lane[roster.rows[:, 0], column] & fleet.active).nonzero()[0]
     if rows.size == 0:
         return leaders
     column = column[rows]
@@ -98,7 +96,7 @@ def geometric_ego_leader(
     reach = LOOKAHEAD_M + radius + fleet.extent[:, 1]
     ahead = dx * np.cos(fleet.yaw) + dy * np.sin(fleet.yaw)
     near = (dx * dx + dy * dy < reach * reach) & (ahead > -radius - fleet.extent[:, 0]) & fleet.active
-    rows = np.flatnonzero(near)
+    rows = near.nonzero()[0]
     if rows.size == 0:
         return
     samples_xy, samples_yaw = sample_paths(fleet, table, rows)
@@ -113,7 +111,7 @@ def geometric_ego_leader(
     keep = hit[np.arange(len(rows)), first]
     if not keep.any():
         return
-    local, first = np.flatnonzero(keep), first[keep]
+    local, first = keep.nonzero()[0], first[keep]
     rows = rows[local]
     path_yaw = samples_yaw[local, first]
     cos_p, sin_p = np.cos(path_yaw), np.sin(path_yaw)

@@ -156,8 +156,8 @@ def _siblings(table: LaneTable) -> tuple[np.ndarray, np.ndarray]:
     lanes = np.full((table.n_lanes, width), -1, dtype=np.int64)
     lengths = np.zeros((table.n_lanes, width))
     for a, entries in enumerate(found):
-        for k, (b, shared) in enumerate(entries):
-            lanes[a, k], lengths[a, k] = b, shared
+        for k, (sibling, shared) in enumerate(entries):
+            lanes[a, k], lengths[a, k] = sibling, shared
     return lanes, lengths
 
 

@@ -205,6 +205,7 @@ class SimWorld:
 
     def _ego_centre(self) -> np.ndarray:
         ego, offset = self.ego, self.ego_params.centre_offset_m
+        assert ego is not None  # callers check has_ego first
         return np.array(
             [ego.rear_x + offset * math.cos(ego.yaw_rad), ego.rear_y + offset * math.sin(ego.yaw_rad)]
         )

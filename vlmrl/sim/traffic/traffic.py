@@ -128,7 +128,7 @@ class Traffic:
         if ego is not None:
             self.roster.load(self.fleet, ego)
         leaders = path_leaders(self.fleet, self.table, self.roster, ego)
-        if needs_geometric_search(ego):
+        if ego is not None and needs_geometric_search(ego):
             geometric_ego_leader(self.fleet, self.table, leaders, ego, self.params.lateral_margin_m)
         return leaders
 

@@ -53,11 +53,11 @@ def maintain(
     cyclic = deadlocked(fleet, leaders, params.deadlock_s) & ~leaving & ~stuck
     respawned = 0
     for slot in (leaving | stuck | cyclic).nonzero()[0]:
-        spawner.respawn(fleet, slot, rng, ego)
+        spawner.respawn(fleet, int(slot), rng, ego)
         respawned += 1
     revoke_stale(fleet, table, time_s, params.grant_patience_s)
     for slot in (~fleet.active).nonzero()[0] if not fleet.active.all() else ():
         if rng.random() < elapsed_s:
-            spawner.respawn(fleet, slot, rng, ego)
+            spawner.respawn(fleet, int(slot), rng, ego)
             respawned += 1
     return Removals(respawned, int(stuck.sum()), int(cyclic.sum()))

@@ -1,19 +1,26 @@
 """The paper's driving metrics (Sec. 5.2; reference spec 5.4), per episode and over a set of episodes.
 
-AS average speed (km/h, standing time included), RC routes completed in the episode, TD distance
-driven (m), CS collision speed (km/h, 0 without a collision, averaged over all episodes as the
-reference does), CR fraction of episodes ended by a collision, ICT env steps since the previous
-collision of the same env (over collided episodes only), DCF collisions per km and TCF collisions per
-1,000 steps (per episode, then averaged). DCF floors the distance at 1 m: the reference divided by zero.
+Training (`EpisodeRecord`, `summarize`): AS average speed (km/h, standing time included), RC routes
+completed in the episode, TD distance driven (m), CS collision speed (km/h, 0 without a collision,
+averaged over all episodes as the reference does), CR fraction of episodes ended by a collision, ICT
+env steps since the previous collision of the same env (over collided episodes only), DCF collisions
+per km and TCF collisions per 1,000 steps (per episode, then averaged). DCF floors the distance at
+1 m: the reference divided by zero.
+
+Evaluation on fixed routes (`RouteEpisode`, `summarize_routes`): the same metrics with RC the fraction
+of the route driven (clipped at 1), TD summed over one pass of the routes (as the reference), SR the
+fraction of episodes ending within 5 m of the route's final waypoint, and, computed on our simulator,
+a CARLA-Leaderboard-1.0-style driving score (route completion x infraction penalty), infractions per
+km, arrival rate and strict success. docs/metrics.md gives every formula and its source.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from vlmrl.core.state import DrivingState, Termination
+from vlmrl.core.state import CollisionKind, DrivingState, Termination
 
 METRIC_NAMES = ("AS", "RC", "TD", "CS", "CR", "ICT", "DCF", "TCF")
 MIN_DISTANCE_KM = 1e-3
@@ -110,3 +117,250 @@ def termination_shares(records: list[EpisodeRecord]) -> dict[str, float]:
         for reason in Termination
         if reason != Termination.NONE
     }
+
+
+# ---------------------------------------------------------------------------------------------------
+# Evaluation on fixed routes: the paper's test metrics and a CARLA-Leaderboard-style driving score.
+
+SUCCESS_RADIUS_M = 5.0  # success: the episode ends within this distance of the route's final waypoint
+OFF_ROUTE_LANES_M = 3.0  # metres driven farther than this from the route's lane centre are outside its lanes
+ROUTE_DEVIATION_M = 30.0  # leaderboard 1.0: farther than this from the route ends the route
+
+# Infraction penalty coefficients of CARLA Leaderboard 1.0, as published in carla-simulator/leaderboard
+# (leaderboard/utils/statistics_manager.py, commit e4f85712d8c6a400846649dca4000e0597cbe20e). Earlier
+# 2020 revisions of that file used 0.80/0.70/0.50/0.90/0.95; leaderboard 2.x changed the rules again.
+LEADERBOARD_VERSION = (
+    "CARLA Leaderboard 1.0 (carla-simulator/leaderboard leaderboard/utils/statistics_manager.py, "
+    "commit e4f85712d8c6a400846649dca4000e0597cbe20e)"
+)
+INFRACTION_PENALTIES = {
+    "collisions_pedestrian": 0.50,
+    "collisions_vehicle": 0.60,
+    "collisions_layout": 0.65,
+    "red_light": 0.70,
+    "stop_infraction": 0.80,
+}
+OUTSIDE_ROUTE_LANES = "outside_route_lanes"  # penalty: 1 - the fraction of the route driven outside its lanes
+ROUTE_ENDING_INFRACTIONS = ("route_dev", "vehicle_blocked", "route_timeout")  # end the route, no coefficient
+INFRACTION_KINDS = (*INFRACTION_PENALTIES, OUTSIDE_ROUTE_LANES, *ROUTE_ENDING_INFRACTIONS)
+ROUTE_DEVIATION = (
+    "route_deviation"  # the evaluation's own end (not an env termination): see ROUTE_DEVIATION_M
+)
+COLLISION_INFRACTIONS = {
+    CollisionKind.VEHICLE: "collisions_vehicle",
+    CollisionKind.STATIC: "collisions_layout",
+}
+ENDING_INFRACTIONS = {
+    ROUTE_DEVIATION: "route_dev",
+    Termination.STALLED.name.lower(): "vehicle_blocked",
+    Termination.TIME_LIMIT.name.lower(): "route_timeout",
+    Termination.DISTANCE.name.lower(): "route_timeout",
+}
+ROUTE_METRIC_NAMES = (
+    "SR",
+    "RC",
+    "TD",
+    "AS",
+    "CS",
+    "CR",
+    "ICT",
+    "DCF",
+    "TCF",
+    "DS",
+    "IP",
+    "arrival_rate",
+    "strict_success_rate",
+    "infractions_per_km",
+)
+
+
+@dataclass
+class RouteEpisode:
+    """One evaluation episode on one fixed route: where it ran and what happened (JSON-ready)."""
+
+    map: str
+    traffic: str
+    seed: int  # the evaluation seed (the episode's world seed is `episode_seed`)
+    route_index: int
+    repeat: int  # 0..N-1: the N episodes per route and seed
+    start: int
+    goal: int
+    episode_seed: int
+    route_length_m: float
+    steps: int
+    termination: str  # a Termination name in lower case, or "route_deviation"
+    success: bool  # ended within SUCCESS_RADIUS_M of the route's final waypoint
+    route_completion: float  # fraction of the route driven, clipped at 1
+    distance_m: float
+    average_speed_kmh: float
+    collided: bool
+    collision_kind: str | None  # "vehicle" or "static" (kerb, obstacle, leaving the drivable area)
+    collision_speed_kmh: float  # 0 without a collision
+    collision_step: int | None  # the episode step of the first collision
+    off_route_m: float  # metres driven farther than OFF_ROUTE_LANES_M from the route's lane centre
+    infractions: list[str] = field(default_factory=list)  # leaderboard kinds, in the order they happened
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def route_completion(routes_completed: float) -> float:
+    """RC of an evaluation episode: the fraction of its route driven, clipped to [0, 1] (the reference)."""
+    return min(max(float(routes_completed), 0.0), 1.0)
+
+
+def outside_route_fraction(off_route_m: float, route_length_m: float) -> float:
+    """The fraction of the route's length driven outside its lanes, in [0, 1] (leaderboard 1.0)."""
+    return min(max(off_route_m, 0.0) / max(route_length_m, 1.0), 1.0)
+
+
+def infraction_penalty(infractions: list[str], outside_fraction: float = 0.0) -> float:
+    """Product of the infractions' coefficients and (1 - the fraction driven outside the route's lanes)."""
+    unknown = set(infractions) - set(INFRACTION_KINDS)
+    if unknown:
+        raise ValueError(f"unknown infraction kind(s) {sorted(unknown)}: use {', '.join(INFRACTION_KINDS)}")
+    penalty = float(np.prod([INFRACTION_PENALTIES.get(kind, 1.0) for kind in infractions]))
+    return penalty * (1.0 - min(max(outside_fraction, 0.0), 1.0))
+
+
+def driving_score(completion: float, infractions: list[str], outside_fraction: float = 0.0) -> float:
+    """Leaderboard-1.0-style driving score of one route in [0, 1]: completion x infraction penalty."""
+    return route_completion(completion) * infraction_penalty(infractions, outside_fraction)
+
+
+def episode_infractions(collision_kind: int | None, termination: str, off_route_m: float) -> list[str]:
+    """The leaderboard infractions of one episode: its collision, driving outside the route's lanes,
+    and what ended it early (blocked, timed out, deviated)."""
+    found = []
+    if collision_kind is not None and CollisionKind(collision_kind) != CollisionKind.NONE:
+        found.append(COLLISION_INFRACTIONS[CollisionKind(collision_kind)])
+    if off_route_m > 0.0:
+        found.append(OUTSIDE_ROUTE_LANES)
+    if termination in ENDING_INFRACTIONS:
+        found.append(ENDING_INFRACTIONS[termination])
+    return found
+
+
+class RouteEpisodeAccumulator:
+    """Running sums of one evaluation episode; `finish` returns its RouteEpisode."""
+
+    def __init__(self) -> None:
+        self.steps = 0
+        self.speed_sum = 0.0
+        self.off_route_m = 0.0
+        self.collision: tuple[int, float, int] | None = None  # kind, speed km/h, step of the first one
+        self.state: DrivingState | None = None
+
+    def step(self, state: DrivingState) -> None:
+        self.steps += 1
+        self.speed_sum += float(state.speed_kmh)
+        if abs(float(state.lateral_offset_m)) > OFF_ROUTE_LANES_M:
+            self.off_route_m += float(state.distance_step_m)
+        if bool(state.collided) and self.collision is None:
+            self.collision = (int(state.collision_kind), float(state.collision_speed_kmh), self.steps)
+        self.state = state
+
+    def finish(self, termination: str, **where) -> RouteEpisode:
+        """The record; `where` holds the fields that say where it ran (map, traffic, seed, route ...)."""
+        if self.state is None:
+            raise ValueError("an episode needs at least one step")
+        kind, speed, step = self.collision if self.collision is not None else (None, 0.0, None)
+        return RouteEpisode(
+            **where,
+            steps=self.steps,
+            termination=termination,
+            success=bool(self.state.success),
+            route_completion=route_completion(float(self.state.routes_completed)),
+            distance_m=float(self.state.distance_driven_m),
+            average_speed_kmh=self.speed_sum / self.steps,
+            collided=kind is not None,
+            collision_kind=CollisionKind(kind).name.lower() if kind is not None else None,
+            collision_speed_kmh=speed,
+            collision_step=step,
+            off_route_m=self.off_route_m,
+            infractions=episode_infractions(kind, termination, self.off_route_m),
+        )
+
+
+def episode_driving_score(record: RouteEpisode) -> float:
+    """The driving score of one recorded episode."""
+    outside = outside_route_fraction(record.off_route_m, record.route_length_m)
+    return driving_score(record.route_completion, record.infractions, outside)
+
+
+def episode_penalty(record: RouteEpisode) -> float:
+    """The infraction penalty of one recorded episode."""
+    return infraction_penalty(
+        record.infractions, outside_route_fraction(record.off_route_m, record.route_length_m)
+    )
+
+
+def infractions_per_km(records: list[RouteEpisode]) -> dict[str, float]:
+    """Infractions of each kind (and `total`) per km of route driven, pooled over `records`; the
+    route km of an episode are route completion x route length, floored at 1 m (leaderboard 1.0)."""
+    km = sum(max(r.route_completion * r.route_length_m / 1000.0, MIN_DISTANCE_KM) for r in records)
+    counts = {kind: sum(r.infractions.count(kind) for r in records) for kind in INFRACTION_KINDS}
+    rates = {kind: count / km if records else float("nan") for kind, count in counts.items()}
+    rates["total"] = sum(counts.values()) / km if records else float("nan")
+    return rates
+
+
+def _passes(records: list[RouteEpisode]) -> list[list[RouteEpisode]]:
+    """Records grouped by one drive over the route set (map, traffic, seed, repeat), by route index."""
+    groups: dict[tuple, list[RouteEpisode]] = {}
+    for record in records:
+        groups.setdefault((record.map, record.traffic, record.seed, record.repeat), []).append(record)
+    return [sorted(group, key=lambda r: r.route_index) for group in groups.values()]
+
+
+def collision_intervals(records: list[RouteEpisode]) -> list[int]:
+    """ICT samples: steps from the previous collision (or the start) of the same pass over the routes,
+    driven in route order, to each collision (the reference counts env steps across episodes)."""
+    intervals = []
+    for group in _passes(records):
+        since = 0
+        for record in group:
+            if record.collision_step is not None:
+                intervals.append(since + record.collision_step)
+                since = record.steps - record.collision_step
+            else:
+                since += record.steps
+    return intervals
+
+
+def summarize_routes(records: list[RouteEpisode]) -> dict:
+    """The evaluation metrics over `records` (NaN where undefined): see the module docstring."""
+    if not records:
+        nan = dict.fromkeys(ROUTE_METRIC_NAMES, float("nan"))
+        nan["infractions_per_km"] = infractions_per_km([])
+        return {"episodes": 0, **nan}
+    collided = np.array([r.collided for r in records], dtype=float)
+    distance_km = np.array([r.distance_m for r in records]) / 1000.0
+    steps = np.array([r.steps for r in records], dtype=float)
+    intervals = collision_intervals(records)
+    arrived = np.array([r.route_completion >= 1.0 for r in records])
+    clean = np.array([r.success and not r.infractions for r in records])
+    return {
+        "episodes": len(records),
+        "SR": float(np.mean([r.success for r in records])),
+        "RC": float(np.mean([r.route_completion for r in records])),
+        "TD": float(np.mean([sum(r.distance_m for r in group) for group in _passes(records)])),
+        "AS": float(np.mean([r.average_speed_kmh for r in records])),
+        "CS": float(np.mean([r.collision_speed_kmh for r in records])),
+        "CR": float(collided.mean()),
+        "ICT": float(np.mean(intervals)) if intervals else float("nan"),
+        "DCF": float(np.mean(collided / np.maximum(distance_km, MIN_DISTANCE_KM))),
+        "TCF": float(np.mean(1000.0 * collided / steps)),
+        "DS": float(np.mean([episode_driving_score(r) for r in records])),
+        "IP": float(np.mean([episode_penalty(r) for r in records])),
+        "arrival_rate": float(arrived.mean()),
+        "strict_success_rate": float(clean.mean()),
+        "infractions_per_km": infractions_per_km(records),
+    }
+
+
+def route_termination_shares(records: list[RouteEpisode]) -> dict[str, float]:
+    """The fraction of evaluation episodes each end reason ended (lower-case names; NaN without any)."""
+    reasons = [r.name.lower() for r in Termination if r != Termination.NONE] + [ROUTE_DEVIATION]
+    ends = [r.termination for r in records]
+    return {reason: ends.count(reason) / len(ends) if ends else float("nan") for reason in reasons}

@@ -17,11 +17,13 @@ COMMAND_MODULES = (
     "vlmrl.cli.vlm",
     "vlmrl.cli.drive",
     "vlmrl.cli.train",
+    "vlmrl.cli.eval",
     "vlmrl.cli.bench",
 )
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The argument parser with every room's sub-commands."""
     parser = argparse.ArgumentParser(
         prog="vlmrl",
         description="Safe-driving RL with vision-language-model rewards (VLM-RL) on an embedded simulator or CARLA.",
@@ -33,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run one command; a UserError prints one line and exits 2, Ctrl-C exits 130."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):

@@ -1,1 +1,2 @@
-"""Evaluation: the paper's driving metrics and learning-curve plots."""
+"""Evaluation: the protocol on fixed test/validation routes (`protocol`), learning curves (`curves`) and
+the prompt workbench (`workbench`); the metrics themselves live in `vlmrl.metrics`."""

@@ -1,0 +1,225 @@
+"""`vlmrl eval`: a trained checkpoint, the autopilot or random actions on the maps' fixed routes.
+
+Writes eval.json (records, per-route results, the summary per map and density, the checkpoint's sha256,
+the config and package versions; byte-identical for the same checkpoint, settings and seeds) and
+timing.json (wall time, jobs) next to it, and prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+from vlmrl.core.errors import UserError
+
+POLICIES = ("autopilot", "random")
+DENSITIES = ("empty", "regular", "dense")
+ROUTE_SPLITS = ("test", "validation")
+EVAL_FILE = "eval.json"
+TIMING_FILE = "timing.json"
+DEFAULT_MAP = "grid_small"
+COLUMNS = (  # (summary key, header, format)
+    ("episodes", "ep", "{:>4d}"),
+    ("SR", "SR", "{:>5.2f}"),
+    ("RC", "RC", "{:>5.2f}"),
+    ("CR", "CR", "{:>5.2f}"),
+    ("CS", "CS", "{:>6.2f}"),
+    ("AS", "AS", "{:>6.1f}"),
+    ("TD", "TD", "{:>7.0f}"),
+    ("DS", "DS", "{:>5.2f}"),
+    ("IP", "IP", "{:>5.2f}"),
+    ("strict_success_rate", "strict", "{:>6.2f}"),
+)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "eval",
+        help="evaluate a checkpoint (or the autopilot / random actions) on the maps' fixed routes",
+        description="Drive a map's 10 test (or validation) routes at each traffic density, over seeds; "
+        "writes eval.json and timing.json into --out and prints SR, RC, CR, CS, AS, TD and a "
+        "leaderboard-style driving score (computed on the embedded simulator).",
+    )
+    parser.add_argument(
+        "target", nargs="?", metavar="RUN_DIR|CHECKPOINT", help="a run folder or a checkpoint .zip in one"
+    )
+    parser.add_argument(
+        "--checkpoint", metavar="best|last|STEP", help="which checkpoint of the run (default best, else last)"
+    )
+    parser.add_argument("--policy", help=f"instead of a checkpoint: one of {', '.join(POLICIES)}")
+    parser.add_argument(
+        "--maps",
+        nargs="+",
+        metavar="MAP",
+        help="towns or .xodr files (default: the run's map, or grid_small)",
+    )
+    parser.add_argument(
+        "--traffic",
+        nargs="+",
+        default=[",".join(DENSITIES)],
+        metavar="DENSITY",
+        help="densities, comma- or space-separated (default: empty,regular,dense)",
+    )
+    parser.add_argument("--episodes-per-route", type=int, default=1, metavar="N", help="per seed (default 1)")
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0], metavar="S", help="seeds (default 0)")
+    parser.add_argument("--jobs", type=int, default=1, metavar="J", help="worker processes (default 1)")
+    parser.add_argument("--routes", default="test", help="test (default) or validation routes")
+    parser.add_argument(
+        "--only-routes", nargs="+", type=int, metavar="I", help="evaluate only these route indices (0..9)"
+    )
+    parser.add_argument("--max-steps", type=int, metavar="N", help="end an episode after N steps")
+    parser.add_argument(
+        "--out", type=Path, metavar="DIR", help="output folder (default RUN_DIR/eval for a run folder)"
+    )
+    parser.add_argument("--force", action="store_true", help="overwrite an existing eval.json in --out")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.set_defaults(func=run)
+
+
+def check_args(args: argparse.Namespace) -> None:
+    """One-line errors for what argparse cannot check by itself."""
+    if args.policy is not None and args.policy not in POLICIES:
+        raise UserError(f"unknown policy {args.policy!r}: use one of {', '.join(POLICIES)}")
+    if args.policy is not None and args.target is not None:
+        raise UserError(
+            f"give a run folder / checkpoint or --policy, not both ({args.target}, {args.policy})"
+        )
+    if args.policy is None and args.target is None:
+        raise UserError("nothing to evaluate: give a run folder or checkpoint, or --policy autopilot|random")
+    if args.checkpoint is not None and args.target is None:
+        raise UserError("--checkpoint picks a checkpoint of a run: give the run folder too")
+    if args.routes not in ROUTE_SPLITS:
+        raise UserError(f"unknown route split {args.routes!r}: use one of {', '.join(ROUTE_SPLITS)}")
+    if args.jobs < 1:
+        raise UserError(f"--jobs must be at least 1, got {args.jobs}")
+
+
+def traffic_list(values: list[str]) -> tuple[str, ...]:
+    return tuple(part.strip() for value in values for part in value.split(",") if part.strip())
+
+
+def check_out_dir(out: Path, force: bool) -> Path:
+    """The folder eval.json goes into: UserError if it cannot be written or would be overwritten."""
+    if out.exists() and not out.is_dir():
+        raise UserError(f"--out {out} is a file: give a folder")
+    if (out / EVAL_FILE).exists() and not force:
+        raise UserError(f"{out / EVAL_FILE} exists: pass --force to overwrite it, or choose another --out")
+    existing = out
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise UserError(f"cannot create --out {out}: {existing} is a file, not a folder")
+    if not os.access(existing, os.W_OK | os.X_OK):
+        raise UserError(f"cannot write to --out {out}: {existing} is not writable")
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    check_args(args)
+    from vlmrl.eval.protocol import EvalSettings, PolicySpec
+
+    checkpoint = None
+    if args.target is not None:
+        from vlmrl.rl.checkpoints import resolve_checkpoint
+
+        checkpoint = resolve_checkpoint(args.target, args.checkpoint)
+        policy = PolicySpec("checkpoint", str(checkpoint.model_path), checkpoint.config.algo.name)
+        maps = tuple(args.maps or [checkpoint.config.env.map])
+        world = checkpoint.config.env.world
+    else:
+        policy = PolicySpec(args.policy)
+        maps = tuple(args.maps or [DEFAULT_MAP])
+        world = "sim"
+    settings = EvalSettings(
+        maps=maps,
+        traffic=traffic_list(args.traffic),
+        seeds=tuple(args.seeds),
+        episodes_per_route=args.episodes_per_route,
+        routes=args.routes,
+        route_indices=tuple(args.only_routes) if args.only_routes is not None else None,
+        max_steps=args.max_steps,
+        world=world,
+    )
+    settings.check()
+    if args.out is None:
+        if checkpoint is None or not Path(args.target).is_dir():
+            raise UserError("--out is required unless the target is a run folder (default RUN_DIR/eval)")
+        args.out = checkpoint.run_dir / "eval"
+    out = check_out_dir(args.out, args.force)
+
+    from vlmrl.eval.protocol import check_policy, evaluation_document, map_routes, plan_tasks, run_tasks
+    from vlmrl.worlds import check_world
+
+    check_world(world)
+    routes = map_routes(settings)
+    model = check_policy(policy, settings)
+    tasks = plan_tasks(settings, routes)
+    if checkpoint is not None:
+        print(f"vlmrl eval: {checkpoint.which} checkpoint {checkpoint.model_path}", file=sys.stderr)
+    started = time.perf_counter()
+    records = run_tasks(tasks, policy, jobs=args.jobs, progress=not args.no_progress, model=model)
+    wall_s = time.perf_counter() - started
+    document = evaluation_document(
+        records,
+        settings,
+        routes,
+        policy,
+        checkpoint=checkpoint.describe() if checkpoint is not None else None,
+        config=checkpoint.config.model_dump(mode="json") if checkpoint is not None else None,
+    )
+    timing = {
+        "wall_s": round(wall_s, 3),
+        "episodes": len(records),
+        "episodes_per_s": round(len(records) / wall_s, 4) if wall_s > 0 else None,
+        "env_steps": sum(r.steps for r in records),
+        "env_steps_per_s": round(sum(r.steps for r in records) / wall_s, 1) if wall_s > 0 else None,
+        "jobs": args.jobs,
+    }
+    write_outputs(out, document, timing)
+    if args.json:
+        print(json.dumps({"eval_json": str(out / EVAL_FILE), **pick(document), "timing": timing}))
+    else:
+        print_table(document["summary"], document["overall"])
+        print(
+            f"{timing['episodes']} episodes in {wall_s:.1f} s ({timing['episodes_per_s']} episodes/s, "
+            f"{args.jobs} job(s)); DS: leaderboard-1.0-style driving score on the embedded simulator"
+        )
+        print(f"wrote {out / EVAL_FILE}")
+    return 0
+
+
+def pick(document: dict) -> dict:
+    return {"summary": document["summary"], "overall": document["overall"]}
+
+
+def write_outputs(out: Path, document: dict, timing: dict) -> None:
+    """eval.json (replaced atomically) and timing.json, sorted keys for byte-stable files."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name, content in ((EVAL_FILE, document), (TIMING_FILE, timing)):
+        staging = out / f".{name}.tmp"
+        staging.write_text(json.dumps(content, indent=1, sort_keys=True, allow_nan=False) + "\n")
+        os.replace(staging, out / name)
+
+
+def print_table(summary: list[dict], overall: dict) -> None:
+    rows = [(row["map"], row["traffic"], row) for row in summary]
+    if len(summary) > 1:
+        rows.append(("all", "", overall))
+    map_width = max(len("map"), *(len(str(name)) for name, _, _ in rows))
+    header = f"{'map':<{map_width}}  {'traffic':<7}"
+    for _, title, fmt in COLUMNS:
+        width = len(fmt.format(0 if "d" in fmt else 0.0))
+        header += f" {title:>{width}}"
+    print(header)
+    for name, density, row in rows:
+        line = f"{name:<{map_width}}  {density:<7}"
+        for key, _, fmt in COLUMNS:
+            value = row[key]
+            width = len(fmt.format(0 if "d" in fmt else 0.0))
+            line += " " + (f"{'-':>{width}}" if value is None else fmt.format(value))
+        print(line)

@@ -205,3 +205,28 @@ def test_smoke_2000_steps(tmp_path, tiny_model, config, sets):
     assert saved_timesteps(run_dir / "last" / "model.zip") >= 2000
     last_row = log_rows(run_dir)[-1]
     assert float(last_row["time/total_timesteps"]) >= 2000 and last_row["labeller/frames_per_second"] != ""
+
+
+def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_path):
+    from vlmrl.rl.training import validation_key
+
+    run_dir = tmp_path / "validated"
+    sets = [*SMALL_SAC, "algo.net_arch=[32,32]", "train.validate_every=150", "train.validation_routes=2"]
+    assert train("chen_sac", run_dir, 450, sets) == 0
+    with open(run_dir / "validation.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert [int(r["step"]) for r in rows] == [150, 300, 450]
+    best = json.loads((run_dir / "best" / "validation.json").read_text())
+    ranked = max(rows, key=lambda r: (float(r["SR"]), float(r["RC"]), -float(r["CR"])))
+    first_best = next(
+        r
+        for r in rows
+        if validation_key({k: float(ranked[k]) for k in ("SR", "RC", "CR")})
+        == validation_key({k: float(r[k]) for k in ("SR", "RC", "CR")})
+    )
+    assert best["step"] == int(first_best["step"]) and best["summary"]["episodes"] == 2
+    assert saved_timesteps(run_dir / "best" / "model.zip") == best["step"]
+    out = tmp_path / "eval"
+    argv = ["eval", str(run_dir), "--checkpoint", "best", "--traffic", "regular", "--only-routes", "0"]
+    assert main([*argv, "--out", str(out), "--no-progress"]) == 0
+    assert json.loads((out / "eval.json").read_text())["summary"]

@@ -126,6 +126,13 @@ class TrainConfig(Section):
         1024, ge=1, description="transitions waiting for a reward before the env waits"
     )
     checkpoint_every: int = Field(10_000, ge=1)
+    validate_every: int = Field(
+        20_000,
+        ge=0,
+        description="env steps between evaluations on the validation routes at a checkpoint (0: never); "
+        "the best checkpoint is kept in best/",
+    )
+    validation_routes: int = Field(10, ge=1, description="how many of the map's validation routes to drive")
     log_every: int = Field(1_000, ge=1, description="env steps between CSV/TensorBoard rows")
     metrics_window: int = Field(100, ge=1, description="episodes the training metrics average over")
 

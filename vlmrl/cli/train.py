@@ -83,7 +83,14 @@ def run(args: argparse.Namespace) -> int:
         )
         run_dir = args.run_dir or default_run_dir(config)
         check_run_dir(run_dir, resume=False)
-    trainer = Trainer(config, run_dir, resume=args.resume, show_progress=not args.no_progress)
+    validate = None
+    if config.train.validate_every:
+        from vlmrl.eval.validation import validator
+
+        validate = validator(config)
+    trainer = Trainer(
+        config, run_dir, resume=args.resume, show_progress=not args.no_progress, validator=validate
+    )
     print(
         f"vlmrl train: {config.name} ({config.algo.name.upper()}, reward {config.reward.method}, "
         f"profile {config.profile.name}) -> {run_dir}",

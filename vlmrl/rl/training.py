@@ -4,6 +4,8 @@ Run folder layout:
   config.yaml                 the fully resolved config (profile and its changes included)
   progress.csv, events.*      the metrics (CSV and TensorBoard)
   checkpoints/model_N_steps.zip
+  validation.csv              each validation of a checkpoint: step, SR, RC, CR, CS, AS, DS
+  best/                       model.zip and validation.json of the best validated checkpoint (BEST_RULE)
   last/                       model.zip, replay_buffer/ (SAC), trainer.json: what --resume continues
 Everything that can fail on bad input (unknown method, missing weights, unreachable CARLA, unknown map)
 is checked before anything is written.
@@ -15,6 +17,7 @@ import json
 import shutil
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -32,6 +35,18 @@ if TYPE_CHECKING:
 
 CONFIG_FILE = "config.yaml"
 LAST_DIR = "last"
+BEST_DIR = "best"
+VALIDATION_FILE = "validation.csv"
+VALIDATION_COLUMNS = ("step", "SR", "RC", "CR", "CS", "AS", "DS")
+BEST_RULE = "highest validation SR, then highest RC, then lowest CR; a tie keeps the earlier checkpoint"
+
+# validate(model, checkpoint zip) -> the summary of its episodes on the validation routes (SR, RC, CR, ...)
+Validator = Callable[[Any, Path], dict[str, float]]
+
+
+def validation_key(summary: dict[str, float]) -> tuple[float, float, float]:
+    """The order BEST_RULE ranks validated checkpoints by (larger is better)."""
+    return (summary["SR"], summary["RC"], -summary["CR"])
 
 
 @dataclass
@@ -151,8 +166,11 @@ class Trainer:
         show_progress: bool = True,
         checkpoints: bool = True,
         measure_from: int = 0,
+        validator: Validator | None = None,
     ) -> None:
+        """`validator`, when given, scores checkpoints every `train.validate_every` steps; the best is kept."""
         self.config = config
+        self.validator = validator if checkpoints and run_dir is not None else None
         self.measure_from = measure_from
         self.run_dir = run_dir
         self.resume = resume
@@ -228,10 +246,20 @@ class Trainer:
 
         train = self.config.train
 
+        validate_every = train.validate_every if self.validator is not None else 0
+        next_validation = (
+            (session.model.num_timesteps // validate_every + 1) * validate_every if validate_every else 0
+        )
+
         def save_checkpoint(step: int) -> None:
+            nonlocal next_validation
             assert self.run_dir is not None
             (self.run_dir / "checkpoints").mkdir(exist_ok=True)
-            session.model.save(self.run_dir / "checkpoints" / f"model_{step}_steps.zip")
+            path = self.run_dir / "checkpoints" / f"model_{step}_steps.zip"
+            session.model.save(path)
+            if validate_every and step >= next_validation:
+                next_validation = (step // validate_every + 1) * validate_every
+                self._validate(session, step, path)
             self._save_last(session)
 
         return TrainingCallback(
@@ -298,6 +326,31 @@ class Trainer:
             labeller=session.labeller.stats(),
             window=window,
         )
+
+    def _validate(self, session: _Session, step: int, checkpoint: Path) -> None:
+        """Score one checkpoint on the validation routes, log it, and keep it as best/ if it ranks first."""
+        assert self.validator is not None and self.run_dir is not None
+        summary = self.validator(session.model, checkpoint)
+        log = self.run_dir / VALIDATION_FILE
+        row = [str(step), *(f"{summary[k]:.6g}" for k in VALIDATION_COLUMNS[1:])]
+        with log.open("a") as out:
+            if out.tell() == 0:
+                out.write(",".join(VALIDATION_COLUMNS) + "\n")
+            out.write(",".join(row) + "\n")
+        best = self.run_dir / BEST_DIR
+        record = best / "validation.json"
+        if record.is_file() and validation_key(summary) <= validation_key(
+            json.loads(record.read_text())["summary"]
+        ):
+            return
+        staging = best.with_name(f"{BEST_DIR}.tmp")
+        shutil.rmtree(staging, ignore_errors=True)
+        staging.mkdir()
+        shutil.copyfile(checkpoint, staging / "model.zip")
+        document = {"step": step, "checkpoint": checkpoint.name, "rule": BEST_RULE, "summary": summary}
+        (staging / "validation.json").write_text(json.dumps(document, indent=2, allow_nan=True))
+        shutil.rmtree(best, ignore_errors=True)
+        staging.rename(best)
 
     def _last_dir(self) -> Path:
         assert self.run_dir is not None

@@ -1,0 +1,42 @@
+"""Checkpoint selection without the test set: a training run's checkpoints scored on validation routes.
+
+`validator(config)` is the hook `vlmrl train` hands to the Trainer: it drives a checkpoint's policy
+deterministically on the first `train.validation_routes` validation routes of the training map (spawn
+pairs disjoint from the 10 test routes) at the training density, one episode each, seed 0.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from vlmrl.config import ExperimentConfig
+from vlmrl.eval.protocol import EvalSettings, PolicySpec, map_routes, plan_tasks, run_tasks
+from vlmrl.metrics import summarize_routes
+from vlmrl.rl.training import Validator
+
+
+def validation_settings(config: ExperimentConfig) -> EvalSettings:
+    """The validation episodes of a run: its map and density, seed 0, the first N validation routes."""
+    settings = EvalSettings(
+        maps=(config.env.map,),
+        traffic=(config.env.traffic,),
+        seeds=(0,),
+        routes="validation",
+        route_indices=tuple(range(config.train.validation_routes)),
+        world=config.env.world,
+    )
+    settings.check()
+    return settings
+
+
+def validator(config: ExperimentConfig) -> Validator:
+    """validate(model, checkpoint) -> the summary (SR, RC, CR, ...) of its validation episodes."""
+    settings = validation_settings(config)
+    tasks = plan_tasks(settings, map_routes(settings))  # checked now: a map too small fails before training
+
+    def validate(model: Any, checkpoint: Path) -> dict[str, float]:
+        policy = PolicySpec("checkpoint", model_path=str(checkpoint), algo=config.algo.name)
+        return summarize_routes(run_tasks(tasks, policy, jobs=1, progress=False, model=model))
+
+    return validate

@@ -208,8 +208,10 @@ def test_signals_and_the_lanes_they_control(lane_graph: LaneGraph) -> None:
     xmin, ymin, xmax, ymax = g.bounds
     assert np.all((g.signals[:, 0] > xmin - 30) & (g.signals[:, 0] < xmax + 30))
     assert np.all((g.signals[:, 1] > ymin - 30) & (g.signals[:, 1] < ymax + 30))
-    if len(g.signal_lanes):
-        assert g.signal_lanes[:, 0].max() < len(g.signals) and g.signal_lanes[:, 1].max() < g.n_lanes
+    # Every light controls at least one lane, and every pair names a real light and lane.
+    assert set(g.signal_lanes[:, 0].tolist()) == set(range(len(g.signals)))
+    assert np.all((g.signal_lanes[:, 1] >= 0) & (g.signal_lanes[:, 1] < g.n_lanes))
+    assert len(np.unique(g.signal_lanes, axis=0)) == len(g.signal_lanes)
 
 
 # ---- command line -------------------------------------------------------------------------------------

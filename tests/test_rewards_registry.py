@@ -1,6 +1,7 @@
 """The registry: every method of the paper's tables, typed params with one-line errors, config and CLI."""
 
 import json
+import re
 
 import pytest
 
@@ -36,7 +37,18 @@ def test_registry_holds_every_method_of_table_1_and_the_ablations():
 def test_every_method_has_a_one_line_description_and_default_params():
     for name, cls in REGISTRY.items():
         assert cls.name == name and cls.description and "\n" not in cls.description
-        create_reward_method(name)
+        assert create_reward_method(name).params == cls.Params()
+
+
+def test_descriptions_name_parameters_instead_of_writing_their_default_values():
+    """Configs override the defaults (vlm_sr sets threshold 0.18): a description must not print them."""
+    for name, cls in REGISTRY.items():
+        numbers = {float(n) for n in re.findall(r"\d+(?:\.\d+)?", cls.description)}
+        defaults = {
+            abs(value) for value in cls.Params().model_dump().values() if isinstance(value, float) and value
+        }
+        written = numbers & (defaults - {1.0})  # 1 is part of formulas (1 - sim, [-1, 1])
+        assert not written, f"{name}: description writes default values {sorted(written)}"
 
 
 @pytest.mark.parametrize(
@@ -79,10 +91,28 @@ def test_rewards_list_json(capsys):
     by_name = {r["name"]: r for r in rows}
     assert by_name["vlm_rl"]["needs_vlm"] is True and by_name["chen"]["needs_vlm"] is False
     assert by_name["vlm_rm"]["prompts"] == {"target": "A car is driving safely", "baseline": "A car"}
-    assert all(r["description"] for r in rows)
+    assert [r["description"] for r in rows] == [cls.description for cls in REGISTRY.values()]
+    assert by_name["vlm_sr"]["params"] == {
+        "terminal_penalty": 0.0,
+        "target_prompt": "A car is driving safely",
+        "threshold": 0.32,
+        "reward_success": 1.0,
+        "reward_failure": -1.0,
+    }
 
 
 def test_rewards_list_table(capsys):
+    """One block per method: name, vlm, the wrapped description, then its numeric defaults."""
     assert main(["rewards", "list"]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert lines[0].split() == ["name", "vlm", "description"] and len(lines) == len(REGISTRY) + 1
+    assert lines[0].split() == ["name", "vlm", "description"]
+    starts = [i for i, line in enumerate(lines) if line and not line[0].isspace()][1:]
+    assert [lines[i].split()[0] for i in starts] == list(REGISTRY)
+    blocks = {
+        name: lines[i:j] for name, i, j in zip(REGISTRY, starts, [*starts[1:], len(lines)], strict=True)
+    }
+    vlm_sr = " ".join(" ".join(blocks["vlm_sr"]).split())
+    assert vlm_sr.startswith("vlm_sr yes binary success reward")
+    assert "defaults: terminal_penalty=0, threshold=0.32, reward_success=1, reward_failure=-1" in vlm_sr
+    assert "theta_min=-0.015, theta_max=0" in " ".join(" ".join(blocks["vlm_rl"]).split())
+    assert blocks["chen"][0].split()[1] == "no" and max(len(line) for line in lines) <= 110

@@ -132,10 +132,8 @@ def test_route_from_poses_matches_spawn_indices(lane_graph: LaneGraph) -> None:
 
 
 def test_lane_changes_are_planned_where_lanes_allow() -> None:
-    graphs = [load_map(name) for name in ("multilane",)] if _shipped("multilane") else []
-    if not graphs or not (graphs[0].left_neighbor >= 0).any():
-        pytest.skip("no shipped town with lane changes")
-    g = graphs[0]
+    g = load_map("multilane")  # the shipped town with two lanes each way
+    assert (g.left_neighbor >= 0).any() and (g.right_neighbor >= 0).any()
     seen = set()
     for start, goal in spawn_pairs(g, 60, seed=5):
         plan = plan_route(g, start, goal)
@@ -149,12 +147,6 @@ def test_lane_changes_are_planned_where_lanes_allow() -> None:
                 assert neighbour[before] == after or after in g.successors[neighbour[before]]
                 assert end - first >= MIN_LANE_CHANGE_M / 2
     assert seen == set(CHANGES)
-
-
-def _shipped(name: str) -> bool:
-    from vlmrl.maps import shipped_towns
-
-    return name in shipped_towns()
 
 
 def test_unreachable_goal_and_bad_spawn_index(tmp_path) -> None:

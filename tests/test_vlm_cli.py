@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from vlmrl.cli import main
+from vlmrl.rewards import REGISTRY
 from vlmrl.vlm.open_clip_backend import OpenClipEncoder
 
 
@@ -89,5 +90,10 @@ def test_bench_encoder_json(capsys):
     result = json.loads(capsys.readouterr().out)
     assert result["model"] == "vlmrl-tiny-test (random init)" and result["batch"] == 8
     assert result["images_per_s"] > 0 and result["ms_per_batch"] > 0 and result["frame"] == [48, 64]
-    assert result["scoring_batch"] == 256 and result["scoring_within_target"] in (True, False)
-    assert set(result["scoring_ms"]["per_method"]) >= {"vlm_rl", "lord", "vlm_rm", "chen"}
+    assert result["scoring_batch"] == 256 and result["scoring_target_ms"] == 1.0
+    scoring = result["scoring_ms"]
+    assert result["scoring_within_target"] is (scoring["vlm_rl"] < result["scoring_target_ms"])
+    assert set(scoring["per_method"]) == set(REGISTRY)
+    assert all(ms > 0 for ms in scoring["per_method"].values())
+    assert scoring["vlm_rl"] == scoring["per_method"]["vlm_rl"]
+    assert scoring["max_over_methods"] == max(scoring["per_method"].values())

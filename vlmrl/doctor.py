@@ -8,6 +8,7 @@ import json
 import os
 import socket
 from pathlib import Path
+from typing import Any
 
 DISTRIBUTIONS = (
     "torch",
@@ -22,6 +23,7 @@ OPEN_CLIP_WEIGHT_FILES = ("open_clip_model.safetensors", "open_clip_pytorch_mode
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl doctor` and its options (the CARLA server to probe, --json)."""
     parser = subparsers.add_parser(
         "doctor", help="print what is installed and reachable (versions, CUDA, weights, CARLA)"
     )
@@ -35,12 +37,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Print versions, the accelerator, local VLM weights and the CARLA probe; 0 even when things are missing."""
     from vlmrl.config import load_config
 
     carla_cfg = load_config(args.config).carla
     host = args.host or carla_cfg.host
     port = args.port or carla_cfg.port
-    report = {
+    report: dict[str, Any] = {
         "versions": {name: _version(name) for name in DISTRIBUTIONS},
         "accelerator": _accelerator(),
         "vlm_weights": local_vlm_weights(),

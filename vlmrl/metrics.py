@@ -17,6 +17,7 @@ km, arrival rate and strict success. docs/metrics.md gives every formula and its
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -328,12 +329,11 @@ def collision_intervals(records: list[RouteEpisode]) -> list[int]:
     return intervals
 
 
-def summarize_routes(records: list[RouteEpisode]) -> dict:
+def summarize_routes(records: list[RouteEpisode]) -> dict[str, Any]:
     """The evaluation metrics over `records` (NaN where undefined): see the module docstring."""
     if not records:
         nan = dict.fromkeys(ROUTE_METRIC_NAMES, float("nan"))
-        nan["infractions_per_km"] = infractions_per_km([])
-        return {"episodes": 0, **nan}
+        return {"episodes": 0, **nan, "infractions_per_km": infractions_per_km([])}
     collided = np.array([r.collided for r in records], dtype=float)
     distance_km = np.array([r.distance_m for r in records]) / 1000.0
     steps = np.array([r.steps for r in records], dtype=float)

@@ -11,6 +11,7 @@ SCORING_TARGET_MS = 1.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of `vlmrl bench encoder` (model, batch sizes, frame size, device, precision)."""
     parser.add_argument("--model", default=None, help="model to time (default: the config's vlm.model)")
     parser.add_argument(
         "--random-init",
@@ -97,6 +98,7 @@ def time_rewards(encoder, n: int, rng: np.random.Generator, repeats: int = 200) 
 
 
 def run(args: argparse.Namespace) -> dict:
+    """Time the encoder (ms per batch, images/s) and score + reward of every registered method; one JSON dict."""
     import torch
 
     from vlmrl.config import VlmConfig

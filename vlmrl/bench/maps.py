@@ -6,6 +6,7 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -14,6 +15,7 @@ TARGETS = {"compile_s": 2.0, "load_from_cache_s": 0.2, "nearest_10k_ms": 20.0, "
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of `vlmrl bench maps` (map, route pairs, repeats, seed)."""
     parser.add_argument(
         "--map", default=None, help="map to measure (default: shared Town02, else a shipped town)"
     )
@@ -50,6 +52,7 @@ def _median_s(step, repeats: int) -> float:
 
 
 def run(args: argparse.Namespace) -> dict:
+    """Time compile, cached load, nearest lookups and routing (median of --repeats) against TARGETS."""
     from vlmrl.core.errors import UserError
     from vlmrl.maps import load_map, plan_route
     from vlmrl.maps.compile import compile_lane_graph
@@ -86,7 +89,7 @@ def run(args: argparse.Namespace) -> dict:
             failed += 1
             continue
         route_times.append(time.perf_counter() - start)
-    result = {
+    result: dict[str, Any] = {
         "map": graph.name,
         "lanes": graph.n_lanes,
         "points": len(graph.points),

@@ -27,6 +27,7 @@ TARGET_RATIO_VS_HIGHWAY_ENV = 10.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of `vlmrl bench sim` (map, vehicles, step counts, seed, --vs peer)."""
     parser.add_argument(
         "--map", default=None, help="a shipped town's name or an .xodr path (default: the config's)"
     )
@@ -65,10 +66,12 @@ class _Timed:
 
     @property
     def ms(self) -> float:
+        """Mean wall milliseconds per counted call (0 before any call)."""
         return 1000.0 * self.seconds / max(self.calls, 1)
 
 
 def run(args: argparse.Namespace) -> dict:
+    """Run the three measurements of the module docstring and return them as one JSON-ready dict."""
     from vlmrl.config import EnvConfig
     from vlmrl.maps import load_map
     from vlmrl.sim.world import SimWorld

@@ -16,6 +16,7 @@ from typing import Any
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of `vlmrl bench train` (config, steps, overrides, profile, --vs method)."""
     parser.add_argument(
         "--config", default="vlm_rl", help="shipped config name or YAML file (default vlm_rl)"
     )
@@ -31,6 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Measure the config's training loop (and the --vs method's, with their ratio) after the warm-up."""
     from vlmrl.core.errors import UserError
     from vlmrl.rl.training import resolve_config
 

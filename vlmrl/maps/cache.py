@@ -21,10 +21,12 @@ def cache_dir() -> Path:
 
 
 def cache_key(data: bytes) -> str:
+    """Hash of the map bytes and FORMAT_VERSION: a changed file or a new graph layout misses the cache."""
     return hashlib.sha256(f"vlmrl-lanegraph-v{FORMAT_VERSION}\n".encode() + data).hexdigest()
 
 
 def cache_path(data: bytes, directory: Path | None = None) -> Path:
+    """Where the compiled graph of these map bytes is cached, in `directory` or `cache_dir()`."""
     return (directory or cache_dir()) / f"{cache_key(data)}.npz"
 
 
@@ -43,7 +45,7 @@ def write_cached(path: Path, arrays: dict[str, np.ndarray]) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as handle:
-            np.savez(handle, **arrays)
+            np.savez(handle, allow_pickle=False, **arrays)  # as read_cached reads them
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

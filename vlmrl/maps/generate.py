@@ -154,9 +154,11 @@ class Lattice:
         return (node[0] + d[0], node[1] - d[1])
 
     def is_junction(self, node: Node) -> bool:
+        """A node where three or more streets meet (two make a corner or a straight, not a junction)."""
         return len(self.streets[node]) >= 3
 
     def junctions(self) -> list[Node]:
+        """The junction nodes in sorted order, so road and junction ids are reproducible."""
         return sorted(n for n in self.position if self.is_junction(n))
 
     def road_paths(self) -> list[RoadPath]:
@@ -390,6 +392,8 @@ def _set_header(root: ET.Element, spec: TownSpec) -> None:
     """Fixed date (scenariogeneration writes the current time) and the town's extent, north/south in xodr y."""
     margin = spec.lanes_per_direction * spec.lane_width_m
     header = root.find("header")
+    if header is None:
+        raise ValueError("scenariogeneration wrote no <header> element")
     header.set("date", FILE_DATE)
     header.set("north", str(-min(spec.ys) + margin))
     header.set("south", str(-max(spec.ys) - margin))

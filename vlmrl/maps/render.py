@@ -28,7 +28,7 @@ def junction_hulls(graph: LaneGraph) -> dict[int, np.ndarray]:
     hulls = {}
     for junction in np.unique(graph.lane_junction[graph.lane_junction >= 0]):
         outline = np.concatenate(
-            [lane_outline(graph, i) for i in np.flatnonzero(graph.lane_junction == junction)]
+            [lane_outline(graph, i) for i in np.flatnonzero(graph.lane_junction == junction).tolist()]
         )
         hulls[int(junction)] = outline[ConvexHull(outline).vertices]
     return hulls
@@ -90,8 +90,9 @@ def render_map(graph: LaneGraph, out: Path, route: RoutePlan | None = None, titl
         ax.plot(
             route.waypoints[:, 0], route.waypoints[:, 1], color="#1f5fd6", linewidth=2.4, alpha=0.85, zorder=8
         )
-        ax.scatter(*route.waypoints[0], s=60, c="#2ca02c", zorder=9, label="route start")
-        ax.scatter(*route.waypoints[-1], s=60, c="#d62728", marker="X", zorder=9, label="route goal")
+        (start_x, start_y), (goal_x, goal_y) = route.waypoints[0], route.waypoints[-1]
+        ax.scatter(start_x, start_y, s=60, c="#2ca02c", zorder=9, label="route start")
+        ax.scatter(goal_x, goal_y, s=60, c="#d62728", marker="X", zorder=9, label="route goal")
     spawn = graph.spawn_points
     ax.quiver(
         spawn[:, 0], spawn[:, 1], np.cos(np.radians(spawn[:, 2])), np.sin(np.radians(spawn[:, 2])),

@@ -21,6 +21,7 @@ class MapSource:
     data: bytes
 
     def sha256(self) -> str:
+        """Hex SHA-256 of the file's bytes, which identify the map (not its name or path)."""
         return hashlib.sha256(self.data).hexdigest()
 
     def opendrive_root(self) -> ET.Element:
@@ -40,6 +41,7 @@ class MapSource:
         return root
 
     def text(self) -> str:
+        """The file as text, for carla.Map; `UserError` when it is not UTF-8."""
         try:
             return self.data.decode("utf-8")
         except UnicodeDecodeError:

@@ -21,9 +21,9 @@ def derive_spawn_points(
 ) -> dict[str, np.ndarray]:
     """Deterministic spawn poses (x, y, yaw_deg), their lanes and s, in lane order."""
     predecessors: list[list[int]] = [[] for _ in successors]
-    for lane, nexts in enumerate(successors):
+    for source, nexts in enumerate(successors):
         for j in nexts:
-            predecessors[j].append(lane)
+            predecessors[j].append(source)
     poses, lanes, ss = [], [], []
     for lane in np.flatnonzero(lane_junction < 0):
         length = float(lane_length_m[lane])

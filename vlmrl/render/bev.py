@@ -54,6 +54,7 @@ class VehicleHistory:
         self._boxes: deque[np.ndarray] = deque(maxlen=depth)
 
     def clear(self) -> None:
+        """Forget every recorded step (a new episode starts with an empty history)."""
         self._boxes.clear()
 
     def push(self, corners: np.ndarray) -> None:
@@ -96,6 +97,7 @@ class BevRenderer:
 
     @property
     def shape(self) -> tuple[int, int, int]:
+        """(C, H, W) of the masks `render` returns, for the observation space."""
         return len(BEV_CHANNELS), self.spec.size_px, self.spec.size_px
 
     def render(

@@ -27,14 +27,17 @@ class ViewSpec:
 
     @property
     def ahead_m(self) -> float:
+        """Metres of road the view shows ahead of the ego's centre."""
         return (self.size_px - self.behind_px) / self.pixels_per_m
 
     @property
     def behind_m(self) -> float:
+        """Metres the view shows behind the ego's centre."""
         return self.behind_px / self.pixels_per_m
 
     @property
     def half_width_m(self) -> float:
+        """Metres the view shows to each side of the ego's centre."""
         return self.size_px / 2.0 / self.pixels_per_m
 
     @property

@@ -34,10 +34,12 @@ class StaticLayers:
 
     @property
     def road(self) -> np.ndarray:
+        """(H, W) drivable-area view of the stack: 255 on a lane surface, 0 elsewhere."""
         return self.stack[..., 0]
 
     @property
     def markings(self) -> np.ndarray:
+        """(H, W) lane-marking view of the stack: MARKING_SOLID, MARKING_BROKEN or 0."""
         return self.stack[..., 1]
 
     def map_to_world(self) -> np.ndarray:
@@ -120,6 +122,6 @@ def dashes(edge_px: np.ndarray, road_s: np.ndarray) -> list[np.ndarray]:
     starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
     return [
         edge_px[a : min(b + 1, len(edge_px))]
-        for a, b in zip(starts, stops, strict=True)
+        for a, b in zip(starts.tolist(), stops.tolist(), strict=True)
         if min(b + 1, len(edge_px)) - a >= 2
     ]

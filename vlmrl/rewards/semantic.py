@@ -5,6 +5,8 @@ Pure numpy on (N, D) image embeddings and (D,) goal embeddings; every function i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 # The VLM-RM/VLM-SR/RoboCLIP prompts of the reference (the paper's goal pair is in vlmrl.core.vocabulary).
@@ -12,7 +14,9 @@ SAFE_DRIVING_TARGET = "A car is driving safely"
 CAR_BASELINE = "A car"
 
 
-def similarities(image_embeddings: np.ndarray, goal_embeddings: np.ndarray) -> np.ndarray:
+def similarities(
+    image_embeddings: np.ndarray, goal_embeddings: np.ndarray | Sequence[np.ndarray]
+) -> np.ndarray:
     """Cosine similarities (Eq. 5) of unit image rows with unit goal rows: (N, D), (K, D) -> (N, K) float64.
 
     The product runs in the embeddings' own float dtype (no (N, D) float64 copy), the result is float64.

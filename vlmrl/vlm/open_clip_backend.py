@@ -31,7 +31,7 @@ class OpenClipEncoder(TorchEncoder):
     def __init__(
         self,
         name: str,
-        model: torch.nn.Module,
+        model: open_clip.CLIP | open_clip.CustomTextCLIP,
         tokenizer: Any,
         model_cfg: dict[str, Any],
         preprocess: Preprocess,
@@ -85,7 +85,7 @@ class OpenClipEncoder(TorchEncoder):
                 model_id = f"local-dir:{source.folder}"
                 model_cfg = read_folder_config(source.folder)["model_cfg"]
                 model = open_clip.create_model(model_id, load_weights=False, pretrained_text=False)
-            else:
+            elif source.arch is not None:
                 model_id = source.arch
                 model_cfg = open_clip.get_model_config(source.arch)
                 model = open_clip.create_model(
@@ -93,6 +93,10 @@ class OpenClipEncoder(TorchEncoder):
                     pretrained=None,
                     pretrained_text=False,
                     force_preprocess_cfg=source.tag_preprocess,
+                )
+            else:
+                raise ValueError(
+                    f"model source {source.name!r} has neither a config folder nor an architecture"
                 )
         if source.checkpoint is not None:
             _load_weights(model, source)
@@ -106,6 +110,7 @@ class OpenClipEncoder(TorchEncoder):
 
     @property
     def embed_dim(self) -> int:
+        """D from the model config (`embed_dim`), e.g. 1280 for ViT-bigG-14."""
         return int(self.model_cfg["embed_dim"])
 
     def _embed_pixels(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -144,7 +149,7 @@ def _quiet_random_init_warning() -> Iterator[None]:
         root.removeFilter(keep)
 
 
-def _load_weights(model: torch.nn.Module, source: ModelSource) -> None:
+def _load_weights(model: open_clip.CLIP | open_clip.CustomTextCLIP, source: ModelSource) -> None:
     """Load a checkpoint strictly; any failure is the user's file not fitting the model or being damaged."""
     try:
         open_clip.load_checkpoint(model, str(source.checkpoint), strict=True)

@@ -80,8 +80,8 @@ class Preprocess:
         height, width = x.shape[-2:]
         size = self.image_size
         if self.resize_mode == "shortest":
-            scale = size / min(height, width)
-            target = (max(size, round(height * scale)), max(size, round(width * scale)))
+            ratio = size / min(height, width)
+            target = (max(size, round(height * ratio)), max(size, round(width * ratio)))
         else:
             target = (size, size)
         if (height, width) != target:
@@ -133,6 +133,7 @@ class TorchEncoder(ABC):
 
     @property
     def name(self) -> str:
+        """The model name as given (the text-cache key; says `random init` for random weights)."""
         return self._name
 
     @property

@@ -8,6 +8,11 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from vlmrl.vlm.sandbox.model import SandboxEncoder
+    from vlmrl.vlm.torch_encoder import Precision, ResizeMode
 
 SANDBOX_NAME = "vlmrl-sandbox"
 SANDBOX_KEY = "vlmrl_sandbox"  # the section of open_clip_config.json that marks a sandbox folder
@@ -24,7 +29,9 @@ def accepts_sandbox(name: str) -> bool:
         return False
 
 
-def load_sandbox_encoder(name: str, device: str, batch_size: int, precision: str, resize_mode: str):
+def load_sandbox_encoder(
+    name: str, device: str, batch_size: int, precision: Precision, resize_mode: ResizeMode
+) -> SandboxEncoder:
     """The sandbox model as an `Encoder` (the `load_encoder` backend entry)."""
     from vlmrl.vlm.sandbox.model import SandboxEncoder
 

@@ -144,6 +144,7 @@ def save_folder(
 
 
 def read_config(folder: Path) -> dict[str, Any]:
+    """The folder's open_clip_config.json; `UserError` when it is missing or not JSON."""
     path = folder / FOLDER_CONFIG
     if not path.is_file():
         raise UserError(

@@ -79,6 +79,11 @@ class SacConfig(Section):
     use_sde: bool = True
     log_std_init: float = -3.0
     sde_sample_freq: int = Field(-1, description="-1: new gSDE noise once per rollout")
+    shared_encoder: bool = Field(
+        False,
+        description="one BEV encoder trained by the critic, the actor on its detached features (DrQ-v2's "
+        "update: 2 encoder passes forward and 1 backward per gradient step instead of SB3's 5 and 3)",
+    )
 
 
 class PpoConfig(Section):
@@ -133,6 +138,15 @@ class TrainConfig(Section):
         "the best checkpoint is kept in best/",
     )
     validation_routes: int = Field(10, ge=1, description="how many of the map's validation routes to drive")
+    validate_every_minutes: float | None = Field(
+        None, gt=0, description="also validate every this many minutes of training (validation excluded)"
+    )
+    budget_minutes: float | None = Field(
+        None, gt=0, description="stop with a checkpoint after this many wall-clock minutes of training"
+    )
+    budget_cpu_minutes: float | None = Field(
+        None, gt=0, description="stop with a checkpoint after this much process CPU time (minutes)"
+    )
     log_every: int = Field(1_000, ge=1, description="env steps between CSV/TensorBoard rows")
     metrics_window: int = Field(100, ge=1, description="episodes the training metrics average over")
 

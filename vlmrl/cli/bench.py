@@ -12,6 +12,7 @@ BENCHMARKS = {
     "sim": "vlmrl.bench.sim",
     "encoder": "vlmrl.bench.encoder",
     "train": "vlmrl.bench.train",
+    "learn": "vlmrl.bench.learn",
 }
 
 

@@ -103,6 +103,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         episodes = "no episode has finished yet, so no episode metrics"
     state = "interrupted" if summary.interrupted else "finished"
+    if summary.budget_spent:
+        state = "stopped at its time budget"
     print(
         f"vlmrl train: {state} at step {summary.steps} ({summary.env_steps_per_second:.1f} env steps/s); "
         + episodes,

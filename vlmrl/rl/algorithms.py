@@ -92,7 +92,7 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
     }
     if algo.name == "sac":
         sac = algo.sac
-        return LabelledSAC(
+        return sac_class(config)(
             learning_rate=DecaySchedule(sac.learning_rate, sac.learning_rate_final, algo.lr_schedule_power),
             buffer_size=sac.buffer_size,
             learning_starts=sac.learning_starts,
@@ -123,7 +123,16 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
     )
 
 
+def sac_class(config: ExperimentConfig) -> type[LabelledSAC]:
+    """The SAC learner a config selects: SB3's update, or the shared-encoder one."""
+    if config.algo.sac.shared_encoder:
+        from vlmrl.rl.shared_encoder import SharedEncoderSAC
+
+        return SharedEncoderSAC
+    return LabelledSAC
+
+
 def load_model(config: ExperimentConfig, path: str, env: VecEnv, device: str) -> LabelledSAC | LabelledPPO:
     """A saved model, bound to `env`."""
-    cls = LabelledSAC if config.algo.name == "sac" else LabelledPPO
+    cls = sac_class(config) if config.algo.name == "sac" else LabelledPPO
     return cls.load(path, env=env, device=device)

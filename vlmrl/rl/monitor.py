@@ -78,8 +78,12 @@ class TrainingCallback(BaseCallback):
         save_checkpoint: Callable[[int], None] | None,
         show_progress: bool = True,
         measure_from: int = 0,
+        step_hook: Callable[[int], bool] | None = None,
     ) -> None:
+        """`step_hook(num_timesteps)` runs after every step; returning True ends the run (its budget is spent)."""
         super().__init__()
+        self.step_hook = step_hook
+        self.budget_spent = False
         self.measure_from = measure_from
         self.window_start: dict[str, float] | None = None  # counters when the measured window began
         self.lag_sum = 0.0
@@ -138,10 +142,12 @@ class TrainingCallback(BaseCallback):
         if self.checkpoint_every and self.save_checkpoint and self.num_timesteps >= self.next_checkpoint:
             self.next_checkpoint += self.checkpoint_every
             self.save_checkpoint(self.num_timesteps)
+        if self.step_hook is not None and self.step_hook(self.num_timesteps):
+            self.budget_spent = True
         if self.bar is not None and now - self._last_draw >= PROGRESS_INTERVAL_S:
             self._last_draw = now
             self.draw()
-        return not self.stop_requested
+        return not (self.stop_requested or self.budget_spent)
 
     def _on_training_end(self) -> None:
         self.write_log_row()

@@ -4,7 +4,8 @@ Run folder layout:
   config.yaml                 the fully resolved config (profile and its changes included)
   progress.csv, events.*      the metrics (CSV and TensorBoard)
   checkpoints/model_N_steps.zip
-  validation.csv              each validation of a checkpoint: step, SR, RC, CR, CS, AS, DS
+  validation.csv              each validation of a checkpoint: step, training minutes (wall, CPU), gradient
+                              steps, SR, RC, CR, CS, AS, DS
   best/                       model.zip and validation.json of the best validated checkpoint (BEST_RULE)
   last/                       model.zip, replay_buffer/ (SAC), trainer.json: what --resume continues
 Everything that can fail on bad input (unknown method, missing weights, unreachable CARLA, unknown map)
@@ -37,7 +38,7 @@ CONFIG_FILE = "config.yaml"
 LAST_DIR = "last"
 BEST_DIR = "best"
 VALIDATION_FILE = "validation.csv"
-VALIDATION_COLUMNS = ("step", "SR", "RC", "CR", "CS", "AS", "DS")
+VALIDATION_COLUMNS = ("step", "minutes", "cpu_minutes", "gradient_steps", "SR", "RC", "CR", "CS", "AS", "DS")
 BEST_RULE = "highest validation SR, then highest RC, then lowest CR; a tie keeps the earlier checkpoint"
 
 # validate(model, checkpoint zip) -> the summary of its episodes on the validation routes (SR, RC, CR, ...)
@@ -61,6 +62,7 @@ class TrainingSummary:
     gradient_updates: int
     updates_per_second: float
     interrupted: bool
+    budget_spent: bool  # stopped by train.budget_minutes / budget_cpu_minutes
     metrics: dict[str, float]
     labeller: dict[str, float] = field(default_factory=dict)
     window: dict[str, float] = field(default_factory=dict)  # rates from `measure_from` to the end
@@ -144,6 +146,27 @@ def resolve_device(name: str) -> str:
     return name
 
 
+class TrainingClock:
+    """Minutes of training since the run (or this resumption) started, wall and process CPU, with the
+    time spent validating left out, so that budgets and curves count training work only."""
+
+    def __init__(self) -> None:
+        self._wall0, self._cpu0 = time.perf_counter(), time.process_time()
+
+    def minutes(self) -> float:
+        """Wall-clock training minutes."""
+        return (time.perf_counter() - self._wall0) / 60.0
+
+    def cpu_minutes(self) -> float:
+        """Process CPU minutes of training (all threads: learner, labeller, env)."""
+        return (time.process_time() - self._cpu0) / 60.0
+
+    def exclude(self, wall_s: float, cpu_s: float) -> None:
+        """Leave out a span that was not training (a validation)."""
+        self._wall0 += wall_s
+        self._cpu0 += cpu_s
+
+
 @dataclass
 class _Session:
     """The live parts of one run, built together and closed together."""
@@ -152,6 +175,7 @@ class _Session:
     labeller: RewardLabeller
     tracker: EpisodeTracker
     model: LabelledSAC | LabelledPPO
+    clock: TrainingClock = field(default_factory=TrainingClock)
 
 
 class Trainer:
@@ -251,7 +275,10 @@ class Trainer:
             (session.model.num_timesteps // validate_every + 1) * validate_every if validate_every else 0
         )
 
-        def save_checkpoint(step: int) -> None:
+        every_minutes = train.validate_every_minutes if self.validator is not None else None
+        next_minutes = every_minutes
+
+        def save_checkpoint(step: int, validate: bool = False) -> None:
             nonlocal next_validation
             assert self.run_dir is not None
             (self.run_dir / "checkpoints").mkdir(exist_ok=True)
@@ -259,8 +286,24 @@ class Trainer:
             session.model.save(path)
             if validate_every and step >= next_validation:
                 next_validation = (step // validate_every + 1) * validate_every
+                validate = True
+            if validate:
                 self._validate(session, step, path)
             self._save_last(session)
+
+        def on_step(step: int) -> bool:
+            nonlocal next_minutes
+            if every_minutes and next_minutes is not None and session.clock.minutes() >= next_minutes:
+                next_minutes = (session.clock.minutes() // every_minutes + 1) * every_minutes
+                save_checkpoint(step, validate=True)
+            spent_wall = train.budget_minutes is not None and session.clock.minutes() >= train.budget_minutes
+            spent_cpu = (
+                train.budget_cpu_minutes is not None
+                and session.clock.cpu_minutes() >= train.budget_cpu_minutes
+            )
+            return spent_wall or spent_cpu
+
+        timed = every_minutes is not None or train.budget_minutes or train.budget_cpu_minutes
 
         return TrainingCallback(
             session.tracker,
@@ -271,6 +314,7 @@ class Trainer:
             save_checkpoint=save_checkpoint if self.checkpoints else None,
             show_progress=self.show_progress,
             measure_from=self.measure_from,
+            step_hook=on_step if timed else None,
         )
 
     def _learn(self, session: _Session, callback) -> tuple[float, dict[str, float]]:
@@ -322,6 +366,7 @@ class Trainer:
             gradient_updates=updates,
             updates_per_second=updates / wall if wall > 0 else 0.0,
             interrupted=callback.stop_requested,
+            budget_spent=callback.budget_spent,
             metrics=session.tracker.metrics(),
             labeller=session.labeller.stats(),
             window=window,
@@ -330,9 +375,13 @@ class Trainer:
     def _validate(self, session: _Session, step: int, checkpoint: Path) -> None:
         """Score one checkpoint on the validation routes, log it, and keep it as best/ if it ranks first."""
         assert self.validator is not None and self.run_dir is not None
+        minutes, cpu_minutes = session.clock.minutes(), session.clock.cpu_minutes()
+        wall0, cpu0 = time.perf_counter(), time.process_time()
         summary = self.validator(session.model, checkpoint)
+        session.clock.exclude(time.perf_counter() - wall0, time.process_time() - cpu0)
+        counts = {"minutes": minutes, "cpu_minutes": cpu_minutes, "gradient_steps": session.model._n_updates}
         log = self.run_dir / VALIDATION_FILE
-        row = [str(step), *(f"{summary[k]:.6g}" for k in VALIDATION_COLUMNS[1:])]
+        row = [str(step), *(f"{(counts | summary)[k]:.6g}" for k in VALIDATION_COLUMNS[1:])]
         with log.open("a") as out:
             if out.tell() == 0:
                 out.write(",".join(VALIDATION_COLUMNS) + "\n")
@@ -347,7 +396,12 @@ class Trainer:
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
         shutil.copyfile(checkpoint, staging / "model.zip")
-        document = {"step": step, "checkpoint": checkpoint.name, "rule": BEST_RULE, "summary": summary}
+        document = {
+            "step": step,
+            "checkpoint": checkpoint.name,
+            "rule": BEST_RULE,
+            "summary": summary,
+        } | counts
         (staging / "validation.json").write_text(json.dumps(document, indent=2, allow_nan=True))
         shutil.rmtree(best, ignore_errors=True)
         staging.rename(best)

@@ -1,0 +1,54 @@
+"""`vlmrl bench learn`: a time-budgeted run end to end, and its bad inputs (one line, exit 2, nothing written)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from vlmrl.cli import main
+
+TINY = [
+    "algo.sac.learning_starts=100",
+    "algo.sac.train_freq=16",
+    "algo.sac.gradient_steps=2",
+    "algo.sac.batch_size=16",
+    "algo.sac.buffer_size=3000",
+    "algo.net_arch=[32,32]",
+    "train.validation_routes=1",
+]
+
+
+@pytest.mark.parametrize(
+    ("argv", "expected"),
+    [
+        (["--minutes", "1", "--eval-every-minutes", "2"], "budget is too short to evaluate"),
+        (["--minutes", "0"], "positive number of minutes"),
+        (["--minutes", "1", "--config", "no_such_config"], "no_such_config"),
+        (["--minutes", "1", "--vs", "no_such_config"], "no_such_config"),
+        (["--minutes", "1", "--map", "no_such_town"], "no_such_town"),
+        (["--minutes", "1", "--test-seeds", "-1"], "--test-seeds"),
+        (["--minutes", "1", "--set", "train.validation_routes=50"], "out of range"),
+    ],
+)
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv, expected):
+    run_dir = tmp_path / "runs"
+    assert main(["bench", "learn", *argv, "--run-dir", str(run_dir), "--json"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("vlmrl: error:") and expected in err and "\n" not in err
+    assert not run_dir.exists()
+
+
+@pytest.mark.slow
+def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
+    sets = [arg for item in TINY for arg in ("--set", item)]
+    argv = ["bench", "learn", "--config", "chen_sac", "--minutes", "0.5", "--eval-every-minutes", "0.2"]
+    assert (
+        main([*argv, "--test-seeds", "0", "--run-dir", str(tmp_path), "--no-progress", "--json", *sets]) == 0
+    )
+    result = json.loads(capsys.readouterr().out)
+    (run,) = result["runs"]
+    assert [round(p["minutes"], 1) for p in run["curve"]][:2] == [0.2, 0.4]
+    assert run["test"]["episodes"] == 10 and run["tested_checkpoint"] == "best"
+    assert set(run["minutes_to_validation_sr"]) == {"0.5", "0.8", "0.9"}
+    assert result["machine_speed"]["sac_updates_per_second"] > 0

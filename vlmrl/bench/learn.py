@@ -1,0 +1,230 @@
+"""Learning per wall-clock minute: train for a time budget, validate on the way, test at the end.
+
+The run trains `--config` until `--minutes` of wall-clock (or `--cpu-minutes` of process CPU) training
+time are spent (validation time is left out of the budget), validates the policy on the map's
+validation routes every `--eval-every-minutes`, keeps the best validated checkpoint, and finally drives
+that checkpoint on the 10 test routes at the training density for each `--test-seeds` seed. The JSON
+holds the validation curve (minutes, CPU minutes, env and gradient steps, SR/RC/CR), the test metrics,
+the minutes to validation SR 0.5 / 0.8 / 0.9, and the machine's speed on two fixed micro-benchmarks
+with the budget the same work would take on the development machine.
+
+`--vs NAME` trains a second config under the same budget at the same time: each run in its own process
+pinned to one core (its learner, labeller and env share that core), so both get the same machine. A
+single run uses both cores (learner and labeller on separate ones), so its minutes buy about twice a
+`--vs` run's work. The run folders stay: an interrupted run continues with `vlmrl train --resume`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import os
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+SR_THRESHOLDS = (0.5, 0.8, 0.9)
+MAX_STEPS = 100_000_000  # the budget ends the run, not the step count
+# The micro-benchmarks' results on the development machine (2 cores, quiet; `vlmrl bench sim` on
+# Town02 ~1,400 env steps/s there), against which `reference_minutes` scales the budget.
+REFERENCE_ENV_STEPS_PER_S = 1600.0
+REFERENCE_UPDATES_PER_S = 19.0
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the options of `vlmrl bench learn` (config, budget, comparison, evaluation cadence)."""
+    parser.add_argument(
+        "--config", default="vlm_rl", help="shipped config name or YAML file (default vlm_rl)"
+    )
+    budget = parser.add_mutually_exclusive_group(required=True)
+    budget.add_argument("--minutes", type=float, help="wall-clock training budget per run")
+    budget.add_argument("--cpu-minutes", type=float, help="process CPU-time training budget per run")
+    parser.add_argument("--vs", metavar="CONFIG", help="a second config trained side by side, same budget")
+    parser.add_argument(
+        "--eval-every-minutes", type=float, help="minutes of training between validations (default budget/6)"
+    )
+    parser.add_argument("--map", help="train and evaluate on this map instead of the config's")
+    parser.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE")
+    parser.add_argument("--seed", type=int, help="training seed (default: the config's)")
+    parser.add_argument(
+        "--test-seeds", type=int, nargs="+", default=[0, 1, 2], help="evaluation seeds (default 0 1 2)"
+    )
+    parser.add_argument(
+        "--run-dir", type=Path, help="folder for the run folders (default runs/bench-learn-TIME)"
+    )
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Train, validate and test one config (or two side by side); the JSON result."""
+    from vlmrl.core.errors import UserError
+
+    budget = args.minutes if args.minutes is not None else args.cpu_minutes
+    if budget is None or not budget > 0:
+        raise UserError(f"the budget must be a positive number of minutes, got {budget}")
+    every = args.eval_every_minutes if args.eval_every_minutes is not None else budget / 6.0
+    if not 0 < every <= budget:
+        raise UserError(
+            f"--eval-every-minutes {every:g} does not fit the {budget:g}-minute budget: "
+            "the budget is too short to evaluate; raise the budget or lower the interval"
+        )
+    if any(s < 0 for s in args.test_seeds):
+        raise UserError(f"--test-seeds must be >= 0, got {args.test_seeds}")
+    root = args.run_dir or Path("runs") / time.strftime("bench-learn-%Y%m%d-%H%M%S")
+    names = [args.config] if args.vs is None else [args.config, args.vs]
+    jobs = [_job(args, name, root, every, index) for index, name in enumerate(names)]
+    for job in jobs:
+        _check(job)  # every input, both configs, before any training starts
+    result: dict[str, Any] = {"machine_speed": machine_speed(), "budget": _budget(args, every)}
+    if len(jobs) == 1:
+        result["runs"] = [learn(jobs[0])]
+    else:
+        result["sharing"] = "each run in its own process pinned to one core"
+        with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
+            result["runs"] = list(pool.map(learn, jobs))
+    speed = result["machine_speed"]
+    scale = speed["sac_updates_per_second"] / REFERENCE_UPDATES_PER_S
+    result["reference_minutes"] = round(budget * scale, 2)
+    return result
+
+
+def _budget(args: argparse.Namespace, every: float) -> dict[str, Any]:
+    kind = "wall" if args.minutes is not None else "cpu"
+    return {"kind": kind, "minutes": args.minutes or args.cpu_minutes, "eval_every_minutes": every}
+
+
+def _job(args: argparse.Namespace, name: str, root: Path, every: float, index: int) -> dict[str, Any]:
+    """What one learning run needs, as plain data (it may go to another process)."""
+    sets = list(args.sets)
+    if args.map:
+        sets.append(f"env.map={args.map}")
+    sets += [
+        f"train.validate_every_minutes={every}",
+        "train.validate_every=0",
+        f"train.budget_minutes={args.minutes}" if args.minutes is not None else "train.budget_minutes=null",
+        f"train.budget_cpu_minutes={args.cpu_minutes}"
+        if args.cpu_minutes is not None
+        else "train.budget_cpu_minutes=null",
+    ]
+    return {
+        "config": name,
+        "sets": sets,
+        "seed": args.seed,
+        "run_dir": str(root / f"{index}-{Path(name).stem}"),
+        "test_seeds": list(args.test_seeds),
+        "pin_core": None if args.vs is None else index % max(os.cpu_count() or 1, 1),
+        "progress": not args.no_progress,
+    }
+
+
+def _check(job: dict[str, Any]):
+    """(config, validator) of a job, or a UserError: unknown config, bad override, map too small."""
+    from vlmrl.eval.validation import validator
+    from vlmrl.rl.training import check_run_dir, resolve_config
+
+    config = resolve_config(job["config"], job["sets"], None, MAX_STEPS, job["seed"], None)
+    check_run_dir(Path(job["run_dir"]), resume=False)
+    return config, validator(config)
+
+
+def learn(job: dict[str, Any]) -> dict[str, Any]:
+    """Train one config for its budget, then test its best checkpoint; the run's part of the JSON."""
+    if job["pin_core"] is not None and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {job["pin_core"]})
+    from vlmrl.eval.protocol import EvalSettings, PolicySpec, map_routes, plan_tasks, run_tasks
+    from vlmrl.metrics import summarize_routes
+    from vlmrl.rl.checkpoints import resolve_checkpoint
+    from vlmrl.rl.training import VALIDATION_FILE, Trainer
+
+    config, validate = _check(job)
+    run_dir = Path(job["run_dir"])
+    summary = Trainer(config, run_dir, show_progress=job["progress"], validator=validate).run()
+    curve = _curve(run_dir / VALIDATION_FILE)
+    checkpoint = resolve_checkpoint(run_dir)
+    settings = EvalSettings(
+        maps=(config.env.map,),
+        traffic=(config.env.traffic,),
+        seeds=tuple(job["test_seeds"]),
+        world=config.env.world,
+    )
+    settings.check()
+    tasks = plan_tasks(settings, map_routes(settings))
+    policy = PolicySpec("checkpoint", model_path=str(checkpoint.model_path), algo=config.algo.name)
+    test = summarize_routes(run_tasks(tasks, policy, jobs=1, progress=job["progress"]))
+    return {
+        "config": config.name,
+        "run_dir": str(run_dir),
+        "env_steps": summary.steps,
+        "gradient_steps": summary.gradient_updates,
+        "env_steps_per_wall_second": round(summary.env_steps_per_second, 2),  # validation included
+        "interrupted": summary.interrupted,
+        "curve": curve,
+        "minutes_to_validation_sr": {
+            str(t): next((p["minutes"] for p in curve if p["SR"] >= t), None) for t in SR_THRESHOLDS
+        },
+        "tested_checkpoint": checkpoint.which,
+        "test": {k: test[k] for k in ("episodes", "SR", "RC", "CR", "CS", "AS", "DS")},
+    }
+
+
+def _curve(path: Path) -> list[dict[str, float]]:
+    """validation.csv as a list of points (numbers only)."""
+    if not path.is_file():
+        return []
+    with path.open() as handle:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+
+
+def machine_speed() -> dict[str, float]:
+    """Two fixed micro-benchmarks: DrivingEnv steps/s (grid_small, 20 cars, the autopilot, 600 steps)
+    and CPU-profile SAC gradient steps/s (the default network, batch 64, 12 steps, one thread)."""
+    import torch
+
+    from vlmrl.envs.autopilot import Autopilot
+    from vlmrl.worlds import make_env
+
+    env = make_env("grid_small", "regular", seed=0)
+    env.reset(seed=0)
+    pilot = Autopilot()
+    started = time.perf_counter()
+    for _ in range(600):
+        _, _, terminated, truncated, _ = env.step(pilot(env))
+        if terminated or truncated:
+            env.reset()
+    env_rate = 600 / (time.perf_counter() - started)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        updates = _update_rate(env)
+    finally:
+        torch.set_num_threads(threads)
+        env.close()
+    return {"env_steps_per_second": round(env_rate, 1), "sac_updates_per_second": round(updates, 2)}
+
+
+def _update_rate(env) -> float:
+    """Gradient steps/s of the default config's SAC (CPU profile) on a buffer of real observations."""
+    from stable_baselines3 import SAC
+
+    from vlmrl.rl.algorithms import policy_kwargs
+    from vlmrl.rl.training import resolve_config
+
+    config = resolve_config("vlm_rl", [], "cpu", 1, 0, None)
+    model = SAC(
+        "MultiInputPolicy",
+        env,
+        policy_kwargs=policy_kwargs(config),
+        buffer_size=512,
+        learning_starts=1_000,  # learn() below only fills the buffer
+        batch_size=64,
+        use_sde=config.algo.sac.use_sde,
+        seed=0,
+        device="cpu",
+    )
+    model.learn(200)
+    model.train(gradient_steps=2, batch_size=64)  # warm-up
+    started = time.perf_counter()
+    model.train(gradient_steps=12, batch_size=64)
+    return 12 / (time.perf_counter() - started)

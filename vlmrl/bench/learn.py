@@ -43,6 +43,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     budget.add_argument("--cpu-minutes", type=float, help="process CPU-time training budget per run")
     parser.add_argument("--vs", metavar="CONFIG", help="a second config trained side by side, same budget")
     parser.add_argument(
+        "--vs-set",
+        dest="vs_sets",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="overrides for the --vs run only (compare two learner settings of one config)",
+    )
+    parser.add_argument(
         "--eval-every-minutes", type=float, help="minutes of training between validations (default budget/6)"
     )
     parser.add_argument("--map", help="train and evaluate on this map instead of the config's")
@@ -74,6 +82,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise UserError(f"--test-seeds must be >= 0, got {args.test_seeds}")
     root = args.run_dir or Path("runs") / time.strftime("bench-learn-%Y%m%d-%H%M%S")
     names = [args.config] if args.vs is None else [args.config, args.vs]
+    if args.vs_sets and args.vs is None:
+        raise UserError("--vs-set changes the --vs run: name it with --vs CONFIG")
     jobs = [_job(args, name, root, every, index) for index, name in enumerate(names)]
     for job in jobs:
         _check(job)  # every input, both configs, before any training starts
@@ -97,7 +107,7 @@ def _budget(args: argparse.Namespace, every: float) -> dict[str, Any]:
 
 def _job(args: argparse.Namespace, name: str, root: Path, every: float, index: int) -> dict[str, Any]:
     """What one learning run needs, as plain data (it may go to another process)."""
-    sets = list(args.sets)
+    sets = list(args.sets) + (list(args.vs_sets) if index == 1 else [])
     if args.map:
         sets.append(f"env.map={args.map}")
     sets += [
@@ -155,6 +165,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
     test = summarize_routes(run_tasks(tasks, policy, jobs=1, progress=job["progress"]))
     return {
         "config": config.name,
+        "overrides": job["sets"],
         "run_dir": str(run_dir),
         "env_steps": summary.steps,
         "gradient_steps": summary.gradient_updates,

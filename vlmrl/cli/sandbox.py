@@ -1,4 +1,4 @@
-"""`vlmrl vlm train-sandbox` and `vlmrl vlm eval-sandbox`: reproduce and check the offline model.
+"""`vlmrl vlm train-sandbox`, `eval-sandbox` and `calibrate`: reproduce and check the offline model, fit windows.
 
 Only argparse at import time; torch, open_clip and the maps load inside the command functions.
 """
@@ -12,6 +12,7 @@ from pathlib import Path
 from vlmrl.vlm.sandbox import SANDBOX_KEY, SANDBOX_NAME, accepts_sandbox
 
 DEFAULT_HELD_OUT = "grid_large"
+DEFAULT_CALIBRATION_TOWN = "grid_small"
 
 
 def add_train_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -71,6 +72,46 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run_eval)
+
+
+def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl vlm calibrate`."""
+    parser = subparsers.add_parser(
+        "calibrate",
+        help="derive a model's VLM-RL window [theta_min, theta_max] from simulator crashes and close traffic",
+        description="Collects the frames of `eval-sandbox --rollouts N` on MAP (dense traffic, an autopilot "
+        "that turns reckless, until N vehicle crashes), scores them with the vlm_rl reward's CLG score per "
+        "goal pair and sets theta_min to the median score of the collision frames and theta_max to the "
+        "median of the autopilot's close-traffic frames (nearest vehicle 3-10 m). Prints the medians per "
+        "frame kind, how the window treats close-traffic and imminent-collision frames, and the config "
+        "lines to use.",
+    )
+    parser.add_argument("--model", required=True, help=f"model name or folder, e.g. {SANDBOX_NAME}")
+    parser.add_argument(
+        "--map",
+        default=DEFAULT_CALIBRATION_TOWN,
+        help=f"shipped town or .xodr path (default {DEFAULT_CALIBRATION_TOWN})",
+    )
+    parser.add_argument(
+        "--goals",
+        metavar="FILE.json",
+        help="JSON list of {name, positive, negative} (default: the paper's pair)",
+    )
+    parser.add_argument(
+        "--rollouts",
+        type=int,
+        default=40,
+        metavar="N",
+        help="collect simulator episodes until N vehicle collisions (default 40)",
+    )
+    parser.add_argument(
+        "--seed", type=int, default=1, help="seed of the episodes (default 1, as eval-sandbox)"
+    )
+    parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
+    parser.add_argument(
+        "--json", action="store_true", help="print one JSON object (with every frame's score)"
+    )
+    parser.set_defaults(func=run_calibrate)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -148,6 +189,70 @@ def run_eval(args: argparse.Namespace) -> int:
         for kind, (low, mid, high) in first["rollout_clg_percentiles"].items():
             print(f"  {kind.replace('_', ' '):<14} {low:+.3f} {mid:+.3f} {high:+.3f}")
     return 0
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    """Derive theta_min / theta_max per goal pair; print them with the config lines to use."""
+    from vlmrl.core.errors import UserError
+    from vlmrl.maps import load_map
+    from vlmrl.sandbox.calibrate import PAPER_PAIR, calibrate, check_goals
+    from vlmrl.sandbox.evaluate import load_goals
+    from vlmrl.vlm import load_encoder
+
+    if args.rollouts < 1:
+        raise UserError(f"--rollouts must be at least 1 (got {args.rollouts})")
+    goals = load_goals(args.goals) if args.goals else [PAPER_PAIR]
+    check_goals(goals)
+    graph = load_map(args.map)
+    encoder = load_encoder(args.model, device=args.device)
+    result = calibrate(encoder, graph, goals, args.rollouts, args.seed, progress=not args.json)
+    failed = [pair["error"] for pair in result["pairs"] if pair["window"] is None]
+    if len(failed) == len(result["pairs"]):
+        raise UserError("; ".join(failed))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        _print_calibration(result, args.model)
+    if failed:
+        raise UserError("; ".join(failed))
+    return 0
+
+
+def _print_calibration(result: dict, model: str) -> None:
+    from vlmrl.rewards.vlm_methods import ClgParams
+
+    v_max = ClgParams().v_max_kmh
+    alpha = result["alpha"]
+    print(
+        f"{result['model']} on {result['map']} (seed {result['seed']}, episodes until {result['rollouts']} "
+        f"vehicle crashes, {result['seconds']:.0f} s): {_counts(result['frames'])} frames"
+    )
+    print(
+        f"CLG score {alpha:g} sim(pos) - {1 - alpha:g} sim(neg) ({result['method']}); theta_min = median of "
+        f"the collision frames, theta_max = median of the close-traffic frames; use with vlm.model: {model}"
+    )
+    for pair in result["pairs"]:
+        if pair["window"] is None:
+            continue
+        window, fractions = pair["window"], pair["fractions"]
+        print(f"\npair {pair['name']!r}: + {pair['positive']!r} / - {pair['negative']!r}")
+        medians = ", ".join(f"{k.replace('_', ' ')} {v:+.3f}" for k, v in pair["medians"].items())
+        print(f"  median CLG      {medians}")
+        print(f"  window          theta_min {window['theta_min']:+.4f}, theta_max {window['theta_max']:+.4f}")
+        for kind in ("close_traffic", "imminent"):
+            if kind not in fractions:
+                continue
+            share, norm = fractions[kind], pair["median_normalised"][kind]
+            print(
+                f"  {kind.replace('_', ' '):<15} {share['below_theta_min']:6.1%} below theta_min, "
+                f"{share['above_theta_max']:6.1%} above theta_max; median normalised {norm:.2f} "
+                f"(target {norm * v_max:.1f} km/h of {v_max:g})"
+            )
+        config = pair["config"]
+        print(f"  --set           {config['command_line']}")
+        print(f"  YAML (reward:)  {config['yaml']}")
+        if config["yaml_vlm"]:
+            print(f"  YAML (vlm:)     {config['yaml_vlm']}")
 
 
 def _counts(counts: dict[str, int]) -> str:

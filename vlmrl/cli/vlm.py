@@ -9,7 +9,7 @@ import argparse
 import json
 from pathlib import Path
 
-from vlmrl.cli.sandbox import add_eval_parser, add_train_parser
+from vlmrl.cli.sandbox import add_calibrate_parser, add_eval_parser, add_train_parser
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -19,6 +19,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_score_command(vlm_sub)
     add_train_parser(vlm_sub)
     add_eval_parser(vlm_sub)
+    add_calibrate_parser(vlm_sub)
 
 
 def add_score_command(subparsers: argparse._SubParsersAction) -> None:

@@ -18,7 +18,9 @@ COMMAND_MODULES = (
     "vlmrl.cli.drive",
     "vlmrl.cli.train",
     "vlmrl.cli.eval",
+    "vlmrl.cli.report",
     "vlmrl.cli.bench",
+    "vlmrl.cli.experiment",
 )
 
 

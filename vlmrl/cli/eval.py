@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from vlmrl.core.errors import UserError
+from vlmrl.core.files import check_output_dir
 
 POLICIES = ("autopilot", "random")
 DENSITIES = ("empty", "regular", "dense")
@@ -105,17 +106,9 @@ def traffic_list(values: list[str]) -> tuple[str, ...]:
 
 def check_out_dir(out: Path, force: bool) -> Path:
     """The folder eval.json goes into: UserError if it cannot be written or would be overwritten."""
-    if out.exists() and not out.is_dir():
-        raise UserError(f"--out {out} is a file: give a folder")
+    check_output_dir(out, "--out")
     if (out / EVAL_FILE).exists() and not force:
         raise UserError(f"{out / EVAL_FILE} exists: pass --force to overwrite it, or choose another --out")
-    existing = out
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        raise UserError(f"cannot create --out {out}: {existing} is a file, not a folder")
-    if not os.access(existing, os.W_OK | os.X_OK):
-        raise UserError(f"cannot write to --out {out}: {existing} is not writable")
     return out
 
 

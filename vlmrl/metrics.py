@@ -41,6 +41,7 @@ class EpisodeRecord:
     termination: int
 
     def to_dict(self) -> dict:
+        """The record as a plain dict (for trainer.json)."""
         return asdict(self)
 
 
@@ -59,6 +60,7 @@ class EpisodeAccumulator:
         self.inter_collision_steps = float("nan")
 
     def step(self, state: DrivingState, done: bool) -> EpisodeRecord | None:
+        """Add one step; the finished episode's record when `done`, else None."""
         self.total_steps += 1
         self.steps += 1
         self.speed_sum += float(state.speed_kmh)
@@ -82,9 +84,11 @@ class EpisodeAccumulator:
         return record
 
     def state_dict(self) -> dict:
+        """The episode in progress, for a resumable checkpoint."""
         return {"total_steps": self.total_steps, "last_collision_step": self.last_collision_step}
 
     def load_state_dict(self, saved: dict) -> None:
+        """Continue the episode a checkpoint saved."""
         self.total_steps = int(saved["total_steps"])
         self.last_collision_step = int(saved["last_collision_step"])
 
@@ -202,6 +206,7 @@ class RouteEpisode:
     infractions: list[str] = field(default_factory=list)  # leaderboard kinds, in the order they happened
 
     def to_dict(self) -> dict:
+        """The record as a plain dict (eval.json's `records`)."""
         return asdict(self)
 
 
@@ -253,6 +258,7 @@ class RouteEpisodeAccumulator:
         self.state: DrivingState | None = None
 
     def step(self, state: DrivingState) -> None:
+        """Add one step of the evaluation episode."""
         self.steps += 1
         self.speed_sum += float(state.speed_kmh)
         if abs(float(state.lateral_offset_m)) > OFF_ROUTE_LANES_M:

@@ -38,6 +38,7 @@ COLUMNS = (  # (summary key, header, format)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl eval`."""
     parser = subparsers.add_parser(
         "eval",
         help="evaluate a checkpoint (or the autopilot / random actions) on the maps' fixed routes",
@@ -101,6 +102,7 @@ def check_args(args: argparse.Namespace) -> None:
 
 
 def traffic_list(values: list[str]) -> tuple[str, ...]:
+    """Densities from `--traffic` values, each possibly comma-separated."""
     return tuple(part.strip() for value in values for part in value.split(",") if part.strip())
 
 
@@ -113,6 +115,7 @@ def check_out_dir(out: Path, force: bool) -> Path:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Check every input, run the episodes, print the table and write eval.json."""
     check_args(args)
     from vlmrl.eval.protocol import EvalSettings, PolicySpec
 
@@ -187,6 +190,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def pick(document: dict) -> dict:
+    """The parts of eval.json that --json prints."""
     return {"summary": document["summary"], "overall": document["overall"]}
 
 
@@ -200,6 +204,7 @@ def write_outputs(out: Path, document: dict, timing: dict) -> None:
 
 
 def print_table(summary: list[dict], overall: dict) -> None:
+    """The summary as a fixed-width table, one row per map and density."""
     rows = [(row["map"], row["traffic"], row) for row in summary]
     if len(summary) > 1:
         rows.append(("all", "", overall))

@@ -51,6 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """Check every input, then write the report and print where."""
     from vlmrl.report import prepare, write
 
     plan = prepare(

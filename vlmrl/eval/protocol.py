@@ -141,6 +141,7 @@ class EvalSettings:
                 raise UserError(f"--{name} lists a value twice: {', '.join(map(str, values))}")
 
     def to_dict(self) -> dict[str, Any]:
+        """The settings as JSON-ready data (tuples as lists)."""
         data = asdict(self)
         return {key: list(value) if isinstance(value, tuple) else value for key, value in data.items()}
 
@@ -238,6 +239,7 @@ class EpisodeRunner:
                 self.model = load_policy_model(policy.model_path, policy.algo)
 
     def env(self, task: EpisodeTask):
+        """The env for a task's map, density and world, built on first use."""
         key = (task.map, task.traffic, task.world)
         if key not in self.envs:
             from vlmrl.worlds import make_env
@@ -266,6 +268,7 @@ class EpisodeRunner:
         return lambda env, obs: model.predict(obs, deterministic=True)[0]
 
     def run(self, task: EpisodeTask) -> RouteEpisode:
+        """Drive one task's episode to its end; its record."""
         env = self.env(task)
         obs, _ = env.reset(seed=task.episode_seed, options={"route": (task.start, task.goal)})
         act = self.actor(task)
@@ -284,6 +287,7 @@ class EpisodeRunner:
         return record.finish(termination, **task.where())
 
     def close(self) -> None:
+        """Close every env and restore torch's thread count."""
         for env in self.envs.values():
             env.close()
         self.envs.clear()
@@ -411,6 +415,7 @@ def evaluation_document(
 
 
 def package_versions() -> dict[str, str | None]:
+    """Versions of Python and the packages that decide the numbers, for eval.json."""
     versions: dict[str, str | None] = {"python": platform.python_version()}
     for name in VERSIONED_PACKAGES:
         try:

@@ -50,6 +50,7 @@ class Entry:
 
     @property
     def stem(self) -> str:
+        """The run-folder name stem: config, plus the variant if any."""
         return f"{self.config}-{self.variant}" if self.variant else self.config
 
 

@@ -182,6 +182,7 @@ def _ci_text(interval: stats.Interval) -> str:
 
 
 def write_iqm(rows: list[dict[str, Any]], out: Path) -> tuple[str, str]:
+    """The IQM table (Markdown and CSV names); its rows come from `stats`."""
     headers = ["Method", "Config", "Runs", "Tasks"]
     for metric in stats.IQM_METRICS:
         headers += [f"{metric} IQM [95% CI]", f"{metric} mean"]
@@ -281,6 +282,7 @@ def _run_line(group: Group, run: Run, out: Path) -> str:
 
 
 def write_index(plan: Plan, written: dict[str, Any], iqm: tuple) -> Path:
+    """index.md linking every table and figure, with Tables 1-2 and the IQM table inline."""
     _, iqm_md, iqm_csv, iqm_png = iqm
     runs = sum(len(g.runs) for g in plan.groups)
     lines = [

@@ -61,13 +61,16 @@ class Run:
 
     @property
     def seed(self) -> int:
+        """The run's training seed."""
         return self.config.seed
 
     @property
     def eval_path(self) -> Path:
+        """Where `vlmrl eval` wrote this run's eval.json by default."""
         return self.path / EVAL_FILE
 
     def flat_config(self) -> dict[str, Any]:
+        """The config as dotted keys, for grouping runs by what differs."""
         return flatten(self.config.model_dump(mode="json"))
 
 
@@ -84,6 +87,7 @@ class Group:
 
     @property
     def seeds(self) -> list[int]:
+        """The seeds of the group's runs."""
         return [run.seed for run in self.runs]
 
     @property
@@ -105,6 +109,7 @@ def flatten(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def is_run_dir(path: Path) -> bool:
+    """True for a folder holding a run's config.yaml."""
     return path.is_dir() and (path / CONFIG_FILE).is_file()
 
 

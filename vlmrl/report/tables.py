@@ -32,6 +32,7 @@ class Metric:
 
     @property
     def title(self) -> str:
+        """Column header with its unit and an arrow for the better direction."""
         arrow = {True: " ↑", False: " ↓", None: ""}[self.higher_is_better]
         return f"{self.header}{arrow}"
 
@@ -147,6 +148,7 @@ def _collect(runs: list[Run], pick: Callable[[Run], dict[str, float] | None]) ->
 
 
 def training_table(groups: list[Group]) -> Table:
+    """Table 1: each method's training metrics at the end of training, mean ± std over seeds."""
     rows = [
         Row(
             (g.label, g.name, str(len(g.runs)), _seeds(g.runs)),
@@ -168,6 +170,7 @@ def training_table(groups: list[Group]) -> Table:
 
 
 def eval_table(groups: list[Group]) -> Table:
+    """Table 2: each method's test-route metrics from eval.json, mean ± std over seeds."""
     rows = []
     for g in groups:
         evaluated = [r for r in g.runs if r.evaluation is not None]
@@ -305,6 +308,7 @@ def csv_rows(table: Table) -> list[list[str]]:
 
 
 def csv_number(value: float) -> str:
+    """A number for CSV: 6 significant digits, empty for NaN."""
     return f"{value:.6g}" if math.isfinite(value) else ""
 
 

@@ -50,6 +50,7 @@ class TraceRequest:
 
     @property
     def stem(self) -> str:
+        """File name stem of this trace's figure and CSV."""
         return f"{self.group.slug}_seed{self.run.seed}_route{self.route['index']}"
 
 
@@ -75,6 +76,7 @@ class Trace:
 
     @property
     def steps(self) -> int:
+        """Number of steps recorded."""
         return len(self.reward)
 
     def matches_eval(self) -> bool | None:
@@ -173,6 +175,7 @@ class TraceRunner:
         self._encoders: dict[str, Any] = {}
 
     def run(self, request: TraceRequest) -> Trace:
+        """Re-drive the requested evaluation episode deterministically and record its reward trace."""
         import torch
 
         from vlmrl.core.state import DrivingState, Termination

@@ -14,6 +14,10 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
 
 from vlmrl.core.errors import UserError
+from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
+
+# A density name of the vocabulary (empty, regular, dense), checked like a Literal of those names.
+TrafficDensity = Literal[tuple(TRAFFIC_DENSITIES)]  # type: ignore[valid-type]
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
@@ -29,7 +33,7 @@ class EnvConfig(Section):
 
     world: Literal["sim", "carla"] = "sim"
     map: str = Field("grid_small", description="a shipped town's name or a path to an .xodr file")
-    traffic: Literal["empty", "regular", "dense"] = "regular"
+    traffic: TrafficDensity = "regular"
 
 
 class CarlaConfig(Section):

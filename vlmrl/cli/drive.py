@@ -7,10 +7,11 @@ import json
 import sys
 
 from vlmrl.core.errors import UserError
+from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
 
 POLICIES = ("autopilot", "random")
 ROUTE_SOURCES = ("eval", "random")
-TRAFFIC = ("empty", "regular", "dense")
+TRAFFIC = tuple(TRAFFIC_DENSITIES)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -16,9 +16,10 @@ from pathlib import Path
 
 from vlmrl.core.errors import UserError
 from vlmrl.core.files import check_output_dir
+from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
 
 POLICIES = ("autopilot", "random")
-DENSITIES = ("empty", "regular", "dense")
+DENSITIES = tuple(TRAFFIC_DENSITIES)
 ROUTE_SPLITS = ("test", "validation")
 EVAL_FILE = "eval.json"
 TIMING_FILE = "timing.json"

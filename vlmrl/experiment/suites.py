@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
+
 TRAIN_MAP = "@train"  # in eval_maps: the map the run was trained on (its env.map)
 CARLA_MAPS = "../shared/maps/carla"  # CARLA's own towns (not shipped with vlmrl)
 TOWN01 = f"{CARLA_MAPS}/Town01.xodr"
@@ -124,7 +126,7 @@ SUITES: dict[str, Suite] = {
             Entry("Revolve", "revolve"),
             Entry("VLM-RL", "vlm_rl"),
         ),
-        eval_traffic=("empty", "regular", "dense"),
+        eval_traffic=tuple(TRAFFIC_DENSITIES),
     ),
     "ppo": Suite(
         "Fig. 17: VLM-RL-PPO against the PPO baselines",

@@ -8,6 +8,8 @@ from functools import cached_property
 
 import numpy as np
 
+from vlmrl.core.geometry import wrap_angle
+
 # Neighbour counts tried in turn, when a heading is given, to find the nearest point whose lane agrees with it.
 NEAREST_CANDIDATES = (16, 64, 256)
 
@@ -158,7 +160,7 @@ class LaneGraph:
         x = np.interp(s, lane_s, self.points[lo:hi, 0])
         y = np.interp(s, lane_s, self.points[lo:hi, 1])
         yaw = np.interp(s, lane_s, np.unwrap(self.point_yaw[lo:hi]))
-        return np.array([x, y]), float(np.arctan2(np.sin(yaw), np.cos(yaw)))
+        return np.array([x, y]), float(wrap_angle(yaw))
 
     def arrays(self) -> dict[str, np.ndarray]:
         """Every stored array by field name (what the disk cache holds)."""

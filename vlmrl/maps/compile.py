@@ -8,6 +8,7 @@ import xml.etree.ElementTree as ET
 import numpy as np
 
 from vlmrl.core.errors import UserError
+from vlmrl.core.geometry import wrap_angle
 from vlmrl.core.graph import LaneGraph
 from vlmrl.maps.codes import MarkingType, RoadOption
 from vlmrl.maps.conflicts import junction_conflicts
@@ -121,7 +122,7 @@ def _sample_lane(cmap, key: LaneKey, sections) -> dict | None:
     yaw = np.interp(along, arc, np.unwrap(raw[:, 2]))
     return {
         "points": points,
-        "yaw": np.arctan2(np.sin(yaw), np.cos(yaw)),
+        "yaw": wrap_angle(yaw),
         "turn_deg": math.degrees(yaw[-1] - yaw[0]),
         # s measures the stored polyline itself, so lane lengths equal what a route along it covers.
         "s": np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]),

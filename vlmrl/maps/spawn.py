@@ -6,6 +6,8 @@ import math
 
 import numpy as np
 
+from vlmrl.core.geometry import wrap_angle
+
 SPAWN_SPACING_M = 20.0  # distance between consecutive spawn points on one lane
 JUNCTION_MARGIN_M = 8.0  # no spawn point this close to a lane end that touches a junction (or a dead end)
 
@@ -39,7 +41,7 @@ def derive_spawn_points(
             x = np.interp(s, lane_s, points[first:last, 0])
             y = np.interp(s, lane_s, points[first:last, 1])
             yaw = np.interp(s, lane_s, np.unwrap(point_yaw[first:last]))
-            poses.append((x, y, math.degrees(math.atan2(math.sin(yaw), math.cos(yaw)))))
+            poses.append((x, y, math.degrees(float(wrap_angle(yaw)))))
             lanes.append(lane)
             ss.append(s)
     return {

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from vlmrl.core.geometry import wrap_angle
 from vlmrl.core.world import EgoParams
 
 
@@ -43,5 +44,5 @@ def step_bicycle(
     heading = state.yaw_rad + half
     state.rear_x += chord * math.cos(heading)
     state.rear_y += chord * math.sin(heading)
-    state.yaw_rad = math.remainder(state.yaw_rad + turn, math.tau)
+    state.yaw_rad = float(wrap_angle(state.yaw_rad + turn))
     state.speed_ms = new_speed

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from vlmrl.core.geometry import wrap_angle
 from vlmrl.core.state import CollisionKind
 from vlmrl.core.world import EGO_ID, CollisionEvent, EgoParams, VehicleControl, WorldSnapshot
 from vlmrl.sim.dynamics import EgoState, step_bicycle
@@ -235,7 +236,7 @@ class SimWorld:
             ego_extent=self.ego_extent.copy(),
             actor_ids=t.ids[act],
             actor_xy=t.xy[act],
-            actor_yaw_rad=np.arctan2(np.sin(t.yaw[act]), np.cos(t.yaw[act])),
+            actor_yaw_rad=wrap_angle(t.yaw[act]),
             actor_speed_ms=t.speed[act],
             actor_extent=t.extent[act],
             collisions=collisions,

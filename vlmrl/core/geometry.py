@@ -5,11 +5,21 @@ World frame = CARLA's (x forward/east, y right/south, yaw from +x toward +y), an
 
 from __future__ import annotations
 
+from typing import overload
+
 import numpy as np
 
 
+@overload
+def wrap_angle(angle: float) -> float: ...
+
+
+@overload
+def wrap_angle(angle: np.ndarray) -> np.ndarray: ...
+
+
 def wrap_angle(angle: np.ndarray | float) -> np.ndarray | float:
-    """Wrap radians to (-pi, pi]."""
+    """Wrap radians to (-pi, pi] (elementwise for arrays)."""
     return np.pi - np.mod(np.pi - angle, 2 * np.pi)
 
 

@@ -118,6 +118,7 @@ def test_cpu_profile_changes_are_applied_and_recorded():
     cpu = resolve_config("vlm_rl", profile="cpu")
     assert cpu.profile.name == "cpu" and cpu.profile.changes == CPU_CHANGES["sac"]
     assert cpu.algo.sac.gradient_steps == CPU_CHANGES["sac"]["algo.sac.gradient_steps"]
+    assert cpu.algo.sac.shared_encoder and not resolve_config("vlm_rl", profile="gpu").algo.sac.shared_encoder
     gpu = resolve_config("vlm_rl", profile="gpu")
     assert gpu.profile.changes == {} and gpu.algo.sac.gradient_steps == 64 and gpu.algo.sac.batch_size == 256
     mine = resolve_config("vlm_rl", ["algo.sac.batch_size=32"], profile="cpu")

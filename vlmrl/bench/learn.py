@@ -27,10 +27,10 @@ from typing import Any
 
 SR_THRESHOLDS = (0.5, 0.8, 0.9)
 MAX_STEPS = 100_000_000  # the budget ends the run, not the step count
-# The micro-benchmarks' results on the development machine (2 cores, quiet; `vlmrl bench sim` on
-# Town02 ~1,400 env steps/s there), against which `reference_minutes` scales the budget.
-REFERENCE_ENV_STEPS_PER_S = 1600.0
-REFERENCE_UPDATES_PER_S = 19.0
+# The SAC micro-benchmark on the development machine (2 cores, quiet, `vlmrl bench sim` on Town02 at
+# 1,294 env steps/s; three runs gave 8.81, 8.61 and 8.80 updates/s). The update is the bottleneck of
+# CPU training, so `reference_minutes` scales the budget by this machine's update rate against it.
+REFERENCE_UPDATES_PER_S = 8.7
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

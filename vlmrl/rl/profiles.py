@@ -18,11 +18,16 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
     "sac": {
         "algo.autocast_bf16": True,
         "algo.sac.batch_size": 64,
-        "algo.sac.gradient_steps": 6,
+        # One BEV encoder per gradient step instead of SB3's three (vlmrl.rl.shared_encoder): 53 ms per
+        # update against 119 ms, so twice the updates fit in the same time. Measured side by side for 40
+        # minutes (`vlmrl bench learn`, docs/results): validation SR 0.7 vs 0.0 at 30 minutes; on the
+        # test routes SR 0.6 vs 0.5, collision rate 0.33 vs 0.50.
+        "algo.sac.shared_encoder": True,
+        "algo.sac.gradient_steps": 12,
         "algo.sac.learning_starts": 2_000,
-        # With ~10x fewer gradient steps per env step, SAC's learned temperature would take ~10x more env
-        # steps to fall from SB3's initial 1.0 (measured: 0.99 -> 0.89 over 15k steps at lr 1e-4, the
-        # policy staying near-random); it is still learned towards the same target entropy.
+        # With 5-10x fewer gradient steps per env step than the paper, SAC's learned temperature would take
+        # 5-10x more env steps to fall from SB3's initial 1.0 (measured with 6 per 64: 0.99 -> 0.89 over 15k
+        # steps at lr 1e-4, the policy staying near-random); it is still learned towards the same target.
         "algo.sac.ent_coef": "auto_0.1",
     },
     "ppo": {

@@ -263,3 +263,65 @@ def test_a_100k_replay_buffer_of_the_default_observation_fits_in_6_gb():
     buffer = LabelledReplayBuffer(100_000, space, ACT_SPACE, device="cpu")  # zero pages: nothing resident yet
     total = sum(array.nbytes for array in buffer._arrays().values())
     assert total <= 6e9, f"{total / 1e9:.2f} GB"
+
+
+def test_replay_buffer_n_step_returns_stop_at_episode_ends_and_unlabelled_rows():
+    n_envs, n_steps, gamma = 2, 3, 0.9
+    buffer = LabelledReplayBuffer(
+        60, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs, n_steps=n_steps, gamma=gamma
+    )
+    labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=4, capacity=16)
+    buffer.attach(labeller)
+    sink, gate = labeller.sink, threading.Event()
+    labeller.sink = lambda keys, rewards, scores: (gate.wait(), sink(keys, rewards, scores))
+    gate.set()
+
+    def ended(row: int, env: int) -> tuple[bool, bool]:
+        """(done, timeout): env 0 terminates every 7th row, env 1 is truncated every 5th."""
+        return (row % 7 == 6, False) if env == 0 else (row % 5 == 4, row % 5 == 4)
+
+    def add(row: int) -> None:
+        obs = {key: np.zeros((n_envs, *space.shape), space.dtype) for key, space in OBS_SPACE.spaces.items()}
+        next_obs = {key: value.copy() for key, value in obs.items()}
+        obs["state"][:, 0], obs["state"][:, 1] = row, np.arange(n_envs)
+        next_obs["state"][:, 0] = row + 1000
+        done = np.array([ended(row, env)[0] for env in range(n_envs)], np.float32)
+        infos = [
+            {STATE_INFO_KEY: one_state(row * n_envs + env), "TimeLimit.truncated": ended(row, env)[1]}
+            for env in range(n_envs)
+        ]
+        buffer.add(
+            obs, next_obs, np.zeros((n_envs, 2), np.float32), np.zeros(n_envs, np.float32), done, infos
+        )
+
+    for row in range(75):  # 2.5 laps of the 30-row ring
+        add(row)
+    labeller.flush()
+    gate.clear()  # the next rows stay unlabelled: returns must stop before them
+    for row in range(75, 78):
+        add(row)
+    end = buffer.labelled_rows()[1]
+    assert end == 75
+
+    def expected(row: int, env: int) -> tuple[float, int, float, float]:
+        """(return, last row summed, bootstrap discount, done) by the definition, one step at a time."""
+        ret, k = 0.0, 0
+        while True:
+            ret += gamma**k * float(expected_fn5(np.array((row + k) * n_envs + env)))
+            done, timeout = ended(row + k, env)
+            if done or k == n_steps - 1 or row + k + 1 >= end:
+                return ret, row + k, gamma ** (k + 1), float(done and not timeout)
+            k += 1
+
+    for _ in range(10):
+        sample = buffer.sample(64)
+        rows = sample.observations["state"][:, 0].numpy().astype(int)
+        envs = sample.observations["state"][:, 1].numpy().astype(int)
+        for i, (row, env) in enumerate(zip(rows, envs, strict=True)):
+            ret, last, discount, done = expected(row, env)
+            assert sample.rewards[i, 0].item() == pytest.approx(ret, rel=1e-5)
+            assert sample.next_observations["state"][i, 0].item() == last + 1000
+            assert sample.discounts[i, 0].item() == pytest.approx(discount, rel=1e-6)
+            assert sample.dones[i, 0].item() == done
+    gate.set()
+    labeller.close()

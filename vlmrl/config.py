@@ -88,6 +88,9 @@ class SacConfig(Section):
         description="one BEV encoder trained by the critic, the actor on its detached features (DrQ-v2's "
         "update: 2 encoder passes forward and 1 backward per gradient step instead of SB3's 5 and 3)",
     )
+    n_steps: int = Field(
+        1, ge=1, description="n-step returns for the critic's target (1: SAC's one-step TD target)"
+    )
 
 
 class PpoConfig(Section):

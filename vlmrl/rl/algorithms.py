@@ -101,6 +101,7 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
             train_freq=(sac.train_freq, "step"),
             gradient_steps=sac.gradient_steps,
             replay_buffer_class=LabelledReplayBuffer,
+            replay_buffer_kwargs={"n_steps": sac.n_steps, "gamma": algo.gamma},
             ent_coef=sac.ent_coef,
             target_entropy=sac.target_entropy,
             use_sde=sac.use_sde,

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
+from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 
 from vlmrl.core.state import DrivingState
 from vlmrl.rl.labeller import RewardLabeller
@@ -39,8 +40,12 @@ class LabelledReplayBuffer(DictReplayBuffer):
     range [max(0, rows_added - buffer_size), rows_labelled).
     """
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, n_steps: int = 1, gamma: float = 0.99, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
+        if n_steps < 1:
+            raise ValueError(f"n_steps must be at least 1, got {n_steps}")
+        self.n_steps = n_steps
+        self.gamma = gamma
         self.rows_added = 0
         self.transitions_labelled = 0
         self.labeller: RewardLabeller | None = None
@@ -96,7 +101,39 @@ class LabelledReplayBuffer(DictReplayBuffer):
             self.labeller.wait_for((first + 1) * self.n_envs)
             first, end = self.labelled_rows()
         rows = np.random.randint(first, end, size=batch_size)
-        return self._get_samples(rows % self.buffer_size, env=env)
+        if self.n_steps == 1:
+            return self._get_samples(rows % self.buffer_size, env=env)
+        return self._n_step_samples(rows, end, env)
+
+    def _n_step_samples(self, rows: np.ndarray, end: int, env: Any) -> DictReplayBufferSamples:
+        """Transitions from `rows` (global numbers) with n-step returns, as SB3's NStepReplayBuffer does.
+
+        Each return sums gamma**k r_{t+k} up to n steps, stopping after the step that ended its episode
+        (terminated or truncated) or at the last labelled row; `discounts` is gamma**(steps summed), the
+        bootstrap from the next observation of the last step summed.
+        """
+        envs = np.random.randint(0, self.n_envs, size=len(rows))
+        offsets = np.arange(self.n_steps)
+        seq_rows = rows[:, None] + offsets
+        seq_pos, seq_envs = seq_rows % self.buffer_size, envs[:, None]
+        ended = (self.dones[seq_pos, seq_envs] > 0) | (self.timeouts[seq_pos, seq_envs] > 0)
+        last = np.where(ended.any(axis=1), ended.argmax(axis=1), self.n_steps - 1)
+        last = np.minimum(last, end - 1 - rows)  # rows beyond `end` have no reward yet
+        summed = offsets[None, :] <= last[:, None]
+        rewards = self._normalize_reward(self.rewards[seq_pos, seq_envs], env)
+        returns = (rewards * self.gamma**offsets * summed).sum(axis=1, keepdims=True)
+        first_pos, last_pos = seq_pos[:, 0], seq_pos[np.arange(len(rows)), last]
+        done = self.dones[last_pos, envs] * (1 - self.timeouts[last_pos, envs])
+        obs = self._normalize_obs({k: v[first_pos, envs] for k, v in self.observations.items()}, env)
+        next_obs = self._normalize_obs({k: v[last_pos, envs] for k, v in self.next_observations.items()}, env)
+        return DictReplayBufferSamples(
+            observations={k: self.to_torch(v) for k, v in obs.items()},
+            actions=self.to_torch(self.actions[first_pos, envs]),
+            next_observations={k: self.to_torch(v) for k, v in next_obs.items()},
+            dones=self.to_torch(done.reshape(-1, 1)),
+            rewards=self.to_torch(returns.astype(np.float32)),
+            discounts=self.to_torch((self.gamma ** (last + 1)).reshape(-1, 1).astype(np.float32)),
+        )
 
     def save_to(self, directory: Path) -> None:
         """Write the used rows (one .npy per array) and the counters; every stored row must be labelled."""

@@ -37,11 +37,64 @@ class EnvConfig(Section):
 
 
 class CarlaConfig(Section):
-    """Where a CARLA server listens (used when `env.world: carla`, and by `vlmrl doctor`)."""
+    """A CARLA server (`env.world: carla`, and `vlmrl doctor`): where it listens, how it is started, what it runs.
+
+    Env k of `train.n_envs` uses server port `port + k * port_stride` (or `ports[k]`) and Traffic Manager
+    port `its server port + tm_port_offset`, so several servers on one machine never share a port.
+    """
 
     host: str = "127.0.0.1"
-    port: int = Field(2000, ge=1, le=65535)
-    timeout_s: float = Field(10.0, gt=0)
+    port: int = Field(2000, ge=1, le=65535, description="the first env's server (RPC) port")
+    ports: list[Annotated[int, Field(ge=1, le=65535)]] | None = Field(
+        None, description="explicit server ports, one per env (default: port + k * port_stride)"
+    )
+    port_stride: int = Field(
+        10, ge=3, description="port distance between parallel envs' servers (a server uses port and port+1)"
+    )
+    tm_port_offset: int = Field(6000, ge=1, description="Traffic Manager port = server port + this")
+    timeout_s: float = Field(10.0, gt=0, description="client timeout of every request and of each tick")
+    town: str | None = Field(
+        None,
+        description="a CARLA level to load (e.g. Town02, with its buildings); default: env.map's OpenDRIVE "
+        "through generate_opendrive_world",
+    )
+    carla_root: str | None = Field(
+        None, description="CARLA install to start servers from when none answers (default: $CARLA_ROOT)"
+    )
+    launch: Literal["auto", "never"] = Field(
+        "auto", description="auto: start a server on a local host when none answers and a CARLA root is known"
+    )
+    startup_timeout_s: float = Field(180.0, gt=0, description="how long a started server may take to answer")
+    frame_source: Literal["bev", "camera"] = Field(
+        "bev", description="the VLM's frame: our BEV rendering, or a top-down RGB camera like the reference's"
+    )
+    camera_size_px: int = Field(224, ge=16, le=2048, description="the camera frame's width and height")
+    sensor_timeout_s: float = Field(10.0, gt=0, description="a camera frame later than this raises")
+    reconnect_attempts: int = Field(3, ge=0, description="reconnects after a lost server before giving up")
+    hybrid_physics_radius_m: float = Field(50.0, gt=0, description="TM: full physics within this of the ego")
+    distance_to_leading_m: float = Field(2.5, ge=0, description="TM: gap background cars keep to a leader")
+
+    def port_for(self, rank: int) -> int:
+        """The server port of env `rank` (0-based)."""
+        if self.ports is not None:
+            if rank >= len(self.ports):
+                raise UserError(
+                    f"carla.ports lists {len(self.ports)} ports but env {rank} needs one: "
+                    "give one port per env (train.n_envs)"
+                )
+            port = self.ports[rank]
+        else:
+            port = self.port + rank * self.port_stride
+        if port + 1 > 65535 or port + self.tm_port_offset > 65535:
+            raise UserError(
+                f"env {rank}'s CARLA ports ({port}, streaming {port + 1}, Traffic Manager "
+                f"{port + self.tm_port_offset}) exceed 65535: lower carla.port, port_stride or tm_port_offset"
+            )
+        return port
+
+    def tm_port_for(self, rank: int) -> int:
+        """The Traffic Manager port of env `rank`."""
+        return self.port_for(rank) + self.tm_port_offset
 
 
 class VlmConfig(Section):

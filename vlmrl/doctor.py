@@ -6,9 +6,10 @@ import argparse
 import importlib.metadata
 import json
 import os
-import socket
 from pathlib import Path
 from typing import Any
+
+from vlmrl.core.errors import UserError
 
 DISTRIBUTIONS = (
     "torch",
@@ -32,6 +33,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--host", help="CARLA server host (overrides the config)")
     parser.add_argument("--port", type=int, help="CARLA server port (overrides the config)")
+    parser.add_argument(
+        "--n-envs", type=int, help="probe the servers of this many parallel envs (default: the config's)"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)
 
@@ -40,14 +44,24 @@ def run(args: argparse.Namespace) -> int:
     """Print versions, the accelerator, local VLM weights and the CARLA probe; 0 even when things are missing."""
     from vlmrl.config import load_config
 
-    carla_cfg = load_config(args.config).carla
-    host = args.host or carla_cfg.host
-    port = args.port or carla_cfg.port
+    config = load_config(args.config)
+    carla_cfg = config.carla
+    if args.host:
+        carla_cfg.host = args.host
+    if args.port:
+        carla_cfg.port = args.port
+        carla_cfg.ports = None
+    n_envs = args.n_envs or config.train.n_envs
+    if n_envs < 1:
+        raise UserError(f"--n-envs must be at least 1, got {n_envs}")
+    host = carla_cfg.host
+    servers = [{"port": port, **probe_carla(host, port)} for port in carla_ports(carla_cfg, n_envs)]
     report: dict[str, Any] = {
         "versions": {name: _version(name) for name in DISTRIBUTIONS},
         "accelerator": _accelerator(),
         "vlm_weights": local_vlm_weights(),
-        "carla_server": probe_carla(host, port),
+        "carla_server": servers[0],
+        "carla_servers": servers,
     }
     if args.json:
         print(json.dumps(report, indent=2))
@@ -63,12 +77,13 @@ def run(args: argparse.Namespace) -> int:
     )
     for entry in weights:
         print(f"    - {entry['name']}  ({entry['path']})")
-    server = report["carla_server"]
-    print(
-        f"  CARLA server       {host}:{port} {'answers' if server['reachable'] else 'not reachable'}"
-        + (f" (server {server['server_version']})" if server.get("server_version") else "")
-        + (f": {server['detail']}" if server.get("detail") else "")
-    )
+    for server in servers:
+        print(
+            f"  CARLA server       {host}:{server['port']} "
+            + ("answers" if server["reachable"] else "not reachable")
+            + (f" (server {server['server_version']})" if server.get("server_version") else "")
+            + (f": {server['detail']}" if server.get("detail") else "")
+        )
     return 0
 
 
@@ -103,18 +118,13 @@ def local_vlm_weights() -> list[dict[str, str]]:
     return found
 
 
-def probe_carla(host: str, port: int, timeout_s: float = 1.0) -> dict:
-    """Whether a CARLA server answers at host:port: a TCP connect first, then the client's version query."""
-    try:
-        with socket.create_connection((host, port), timeout=timeout_s):
-            pass
-    except OSError as exc:
-        return {"reachable": False, "detail": exc.strerror or str(exc)}
-    try:
-        import carla
+def carla_ports(carla_cfg, n_envs: int) -> list[int]:
+    """The server port of each of n_envs parallel envs (one UserError line when the config cannot give them)."""
+    return [carla_cfg.port_for(rank) for rank in range(n_envs)]
 
-        client = carla.Client(host, port)
-        client.set_timeout(timeout_s * 3)
-        return {"reachable": True, "server_version": client.get_server_version()}
-    except RuntimeError as exc:
-        return {"reachable": False, "detail": f"port open but no CARLA answer ({exc})"}
+
+def probe_carla(host: str, port: int, timeout_s: float = 1.0) -> dict:
+    """Whether a CARLA server answers at host:port and its version (and the client's), or why not."""
+    from vlmrl.carla.client import probe
+
+    return probe(host, port, timeout_s)

@@ -2,13 +2,17 @@
 
 `make_env` is the entry point of the gymnasium id `vlmrl/Driving-v0` (registered on `import vlmrl`):
 `gymnasium.make("vlmrl/Driving-v0", map="Town02.xodr", traffic="regular", eval_mode=False, seed=0)`.
+With `world="carla"`, `world_kwargs` may hold `carla` (a CarlaConfig: server, ports, frame source) and
+`rank` (which parallel env, for its ports).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from vlmrl.config import EnvConfig
+import numpy as np
+
+from vlmrl.config import CarlaConfig, EnvConfig
 from vlmrl.core.errors import UserError
 from vlmrl.core.world import World
 from vlmrl.envs.driving_env import DrivingEnv
@@ -18,17 +22,59 @@ from vlmrl.sim.world import SimWorld
 WORLDS = ("sim", "carla")
 
 
-def check_world(world: str) -> None:
-    """UserError unless `world` names a world this installation can build."""
+def check_world(world: str, carla: CarlaConfig | None = None, n_envs: int = 1) -> None:
+    """UserError unless `world` names a world this installation can build; for CARLA with `carla` given,
+    also unless each env's server answers (or can be started), naming host, port and how to start CARLA."""
     if world not in WORLDS:
         raise UserError(f"unknown world {world!r}: use one of {', '.join(WORLDS)}")
     if world == "carla":
-        raise UserError("world 'carla' (the CARLA server backend) is not built yet: use world 'sim'")
+        from vlmrl.carla.client import carla_module
+
+        carla_module()
+        if carla is not None:
+            check_carla_servers(carla, n_envs)
+
+
+def check_carla_servers(carla: CarlaConfig, n_envs: int = 1) -> None:
+    """UserError unless a server answers on each env's port, or vlmrl may start one there (launch auto,
+    a local host and a CARLA root from carla.carla_root or $CARLA_ROOT)."""
+    from vlmrl.carla.client import connect
+    from vlmrl.carla.server import carla_root, find_launcher, is_local
+
+    root = carla_root(carla.carla_root)
+    can_launch = carla.launch == "auto" and root is not None and is_local(carla.host)
+    if can_launch:
+        assert root is not None
+        find_launcher(root)
+    for rank in range(n_envs):
+        port = carla.port_for(rank)
+        carla.tm_port_for(rank)
+        if can_launch:
+            continue
+        connect(carla.host, port, min(carla.timeout_s, 5.0))
+
+
+class CameraFrameEnv(DrivingEnv):
+    """DrivingEnv whose VLM frame is the CARLA world's top-down RGB camera (carla.frame_source: camera)."""
+
+    def __init__(self, world: Any, **kwargs: Any) -> None:
+        super().__init__(world, **kwargs)
+        self.camera_world = world
+
+    def vlm_frame(self) -> np.ndarray:
+        """The camera's image of the current step, (S, S, 3) uint8 (fetched once per step)."""
+        if self._frame is None:
+            self._frame = self.camera_world.camera_frame()
+        return self._frame
 
 
 def make_world(world: str, map_source: str, *, seed: int | None = 0, **world_kwargs: Any) -> World:
-    """The World named `world` on a shipped town's name or an .xodr path."""
+    """The World named `world` on a shipped town's name or an .xodr path (CARLA: or carla.town's level)."""
     check_world(world)
+    if world == "carla":
+        from vlmrl.carla import CarlaWorld
+
+        return CarlaWorld(map_source, world_kwargs.pop("carla", None), seed=seed, **world_kwargs)
     return SimWorld(load_map(map_source), seed=seed, **world_kwargs)
 
 
@@ -46,6 +92,13 @@ def make_env(
     """A DrivingEnv on a fresh world: `map` is a shipped town's name or an .xodr path (default: the config's)."""
     map_source = map or EnvConfig.model_fields["map"].default
     built = make_world(world, map_source, seed=seed if seed is not None else 0, **(world_kwargs or {}))
-    return DrivingEnv(
-        built, traffic=traffic, eval_mode=eval_mode, seed=seed, render_mode=render_mode, **env_kwargs
-    )
+    env_class = DrivingEnv
+    if getattr(built, "frame_source", "bev") == "camera":
+        env_class = CameraFrameEnv
+    try:
+        return env_class(
+            built, traffic=traffic, eval_mode=eval_mode, seed=seed, render_mode=render_mode, **env_kwargs
+        )
+    except BaseException:
+        built.close()  # a CARLA world holds actors and maybe a server: never leak them
+        raise

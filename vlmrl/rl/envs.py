@@ -33,14 +33,17 @@ class LabellingInputs(gym.Wrapper):
         return obs, 0.0, terminated, truncated, info
 
 
-def build_env(config: ExperimentConfig, seed: int, with_frames: bool) -> gym.Env:
-    """One training env for the config's world, map and traffic."""
+def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int = 0) -> gym.Env:
+    """One training env for the config's world, map and traffic; on CARLA, env `rank` uses its own server
+    port (`carla.port + rank * carla.port_stride`, or `carla.ports[rank]`) and Traffic Manager port."""
+    world_kwargs = {"carla": config.carla, "rank": rank} if config.env.world == "carla" else None
     env = gym.make(
         "vlmrl/Driving-v0",
         map=config.env.map,
         traffic=config.env.traffic,
         world=config.env.world,
         seed=seed,
+        world_kwargs=world_kwargs,
         disable_env_checker=True,
     )
     return LabellingInputs(env, with_frames)
@@ -49,9 +52,12 @@ def build_env(config: ExperimentConfig, seed: int, with_frames: bool) -> gym.Env
 class EnvFactory:
     """A picklable env constructor for one vec-env slot (SubprocVecEnv sends it to the worker)."""
 
-    def __init__(self, config: ExperimentConfig, seed: int, with_frames: bool, in_subprocess: bool) -> None:
+    def __init__(
+        self, config: ExperimentConfig, seed: int, with_frames: bool, in_subprocess: bool, rank: int = 0
+    ) -> None:
         self.config = config
         self.seed = seed
+        self.rank = rank
         self.with_frames = with_frames
         self.in_subprocess = in_subprocess
 
@@ -61,7 +67,7 @@ class EnvFactory:
             import cv2
 
             cv2.setNumThreads(1)
-        return build_env(self.config, self.seed, self.with_frames)
+        return build_env(self.config, self.seed, self.with_frames, self.rank)
 
 
 def make_vec_env(config: ExperimentConfig, n_envs: int, with_frames: bool):
@@ -70,6 +76,6 @@ def make_vec_env(config: ExperimentConfig, n_envs: int, with_frames: bool):
 
     subprocess = n_envs > 1
     factories: list[Callable[[], gym.Env]] = [
-        EnvFactory(config, config.seed + rank, with_frames, subprocess) for rank in range(n_envs)
+        EnvFactory(config, config.seed + rank, with_frames, subprocess, rank) for rank in range(n_envs)
     ]
     return SubprocVecEnv(factories) if subprocess else DummyVecEnv(factories)

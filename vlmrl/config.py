@@ -7,11 +7,21 @@ Unknown keys, wrong types and missing files raise `UserError` naming the file an
 
 from __future__ import annotations
 
+import math
+import re
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, ValidationError
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    ValidationError,
+    field_validator,
+)
 
 from vlmrl.core.errors import UserError
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
@@ -21,18 +31,64 @@ TrafficDensity = Literal[tuple(TRAFFIC_DENSITIES)]  # type: ignore[valid-type]
 
 CONFIG_DIR = Path(__file__).parent / "configs"
 
+# The largest seed (`seed`, every command's `--seed`): numpy and torch take 0..2**32-1 and runs add offsets.
+MAX_SEED = 2**31 - 1
+# The offline model the shipped configs use (vlm.sandbox's name; this layer cannot import it).
+DEFAULT_VLM_MODEL = "vlmrl-sandbox"
+
+
+def _not_blank(text: str) -> str:
+    """A name or language goal: an empty one would be scored (or run) as if it meant something."""
+    if not text.strip():
+        raise ValueError("must not be empty")
+    return text
+
+
+def _plain_value(value: Any) -> Any:
+    """A free-form value (reward params, profile changes): finite if a number, not empty if text. Text
+    such as `-inf` counts as its number: the method's own params model would read it as one."""
+    if isinstance(value, str):
+        _not_blank(value)
+        try:
+            number = float(value)
+        except ValueError:
+            number = 0.0
+        if not math.isfinite(number):
+            raise ValueError("must be a finite number")
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError("must be a finite number")
+    if isinstance(value, dict):
+        return {key: _plain_value(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_plain_value(item) for item in value]
+    return value
+
+
+def _device(name: str) -> str:
+    """A torch device as configs write it (`auto` picks CUDA when present); torch itself would reject a
+    misspelt one only once the model is built."""
+    if not re.fullmatch(r"auto|cpu|mps|cuda(:[0-9]+)?", name):
+        raise ValueError("must be auto, cpu, mps, cuda or cuda:<index>")
+    return name
+
+
+NonBlank = Annotated[str, AfterValidator(_not_blank)]
+Device = Annotated[str, AfterValidator(_device)]
+PlainValue = Annotated[Any, AfterValidator(_plain_value)]
+
 
 class Section(BaseModel):
-    """Base of every config section: unknown keys are errors, assignments are validated."""
+    """Base of every config section: unknown keys are errors, assignments are validated, and no float
+    may be NaN or infinite (either turns every reward or loss into NaN once training runs)."""
 
-    model_config = ConfigDict(extra="forbid", validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
 class EnvConfig(Section):
     """Which world, which town, how much traffic."""
 
     world: Literal["sim", "carla"] = "sim"
-    map: str = Field("grid_small", description="a shipped town's name or a path to an .xodr file")
+    map: NonBlank = Field("grid_small", description="a shipped town's name or a path to an .xodr file")
     traffic: TrafficDensity = "regular"
 
 
@@ -100,20 +156,22 @@ class CarlaConfig(Section):
 class VlmConfig(Section):
     """The vision-language model and the contrasting language goals."""
 
-    model: str = Field(
-        "ViT-bigG-14/laion2b_s39b_b160k", description="open_clip name/pretrained, hf-hub:, file or folder"
+    model: NonBlank = Field(
+        DEFAULT_VLM_MODEL,
+        description="vlmrl-sandbox, an open_clip ARCH/TAG (e.g. ViT-bigG-14/laion2b_s39b_b160k), hf-hub:, "
+        "file or folder",
     )
-    positive_goal: str = "The road is clear with no car accidents"
-    negative_goal: str = "Two cars have collided with each other on the road"
+    positive_goal: NonBlank = "The road is clear with no car accidents"
+    negative_goal: NonBlank = "Two cars have collided with each other on the road"
     batch_size: int = Field(64, ge=1)
-    device: str = "auto"
+    device: Device = "auto"
 
 
 class RewardConfig(Section):
     """The reward method (a registered name) and its parameters."""
 
-    method: str = "vlm_rl"
-    params: dict[str, Any] = Field(default_factory=dict)
+    method: NonBlank = "vlm_rl"
+    params: dict[str, PlainValue] = Field(default_factory=dict)
 
 
 # SAC's entropy temperature: learned from `auto` (initial 1.0) or `auto_<initial>`, as SB3 spells it.
@@ -131,11 +189,11 @@ class SacConfig(Section):
     train_freq: int = Field(64, ge=1, description="env steps (per env) between update phases")
     gradient_steps: int = Field(64, ge=1, description="gradient steps per update phase")
     tau: float = Field(0.02, gt=0, le=1)
-    ent_coef: float | AutoEntropy = Field("auto", description="a value, or auto[_initial] (learned, SB3)")
+    ent_coef: float | AutoEntropy = Field("auto", description="a value >= 0, or auto[_initial], learned")
     target_entropy: float = -2.0
     use_sde: bool = True
     log_std_init: float = -3.0
-    sde_sample_freq: int = Field(-1, description="-1: new gSDE noise once per rollout")
+    sde_sample_freq: int = Field(-1, ge=-1, description="-1: new gSDE noise once per rollout")
     shared_encoder: bool = Field(
         False,
         description="one BEV encoder trained by the critic, the actor on its detached features (DrQ-v2's "
@@ -144,6 +202,13 @@ class SacConfig(Section):
     n_steps: int = Field(
         1, ge=1, description="n-step returns for the critic's target (1: SAC's one-step TD target)"
     )
+
+    @field_validator("ent_coef")
+    @classmethod
+    def _ent_coef_not_negative(cls, value: float | str) -> float | str:
+        if isinstance(value, float) and value < 0:
+            raise ValueError("must be >= 0, or auto[_initial]")
+        return value
 
 
 class PpoConfig(Section):
@@ -167,10 +232,15 @@ class AlgoConfig(Section):
     name: Literal["sac", "ppo"] = "sac"
     gamma: float = Field(0.98, gt=0, le=1)
     lr_schedule_power: float = Field(2.0, gt=0, description="lr = final + (start - final) * remaining**power")
-    net_arch: list[int] = Field(default_factory=lambda: [500, 300], description="policy/value MLP widths")
+    net_arch: list[Annotated[int, Field(ge=1)]] = Field(
+        default_factory=lambda: [500, 300], description="policy/value MLP widths"
+    )
     features_dim: int = Field(256, ge=1, description="BEV CNN output width")
-    cnn_channels: list[int] = Field(
-        default_factory=lambda: [8, 16, 32, 64, 128, 256], description="the six BEV conv layers' widths"
+    cnn_channels: list[Annotated[int, Field(ge=1)]] = Field(
+        default_factory=lambda: [8, 16, 32, 64, 128, 256],
+        min_length=6,
+        max_length=6,
+        description="the six BEV conv layers' widths",
     )
     autocast_bf16: bool = Field(False, description="run the feature extractor under bf16 autocast")
     sac: SacConfig = Field(default_factory=SacConfig)
@@ -182,7 +252,7 @@ class TrainConfig(Section):
 
     total_steps: int = Field(1_000_000, ge=1)
     n_envs: int = Field(1, ge=1, description="environments; more than one run in subprocesses")
-    device: str = "auto"
+    device: Device = "auto"
     torch_threads: int = Field(
         1, ge=1, description="learner torch threads (more oversubscribes 2 cores next to the labeller)"
     )
@@ -197,7 +267,9 @@ class TrainConfig(Section):
         description="env steps between evaluations on the validation routes at a checkpoint (0: never); "
         "the best checkpoint is kept in best/",
     )
-    validation_routes: int = Field(10, ge=1, description="how many of the map's validation routes to drive")
+    validation_routes: int = Field(
+        10, ge=1, le=10, description="how many of the map's 10 validation routes to drive"
+    )
     validate_every_minutes: float | None = Field(
         None, gt=0, description="also validate every this many minutes of training (validation excluded)"
     )
@@ -215,14 +287,14 @@ class ProfileConfig(Section):
     """Which hardware profile sized the update work, and what it changed from the method's file."""
 
     name: Literal["cpu", "gpu"] = "gpu"
-    changes: dict[str, Any] = Field(default_factory=dict)
+    changes: dict[str, PlainValue] = Field(default_factory=dict)
 
 
 class ExperimentConfig(Section):
     """A whole experiment."""
 
-    name: str = "experiment"
-    seed: int = 0
+    name: NonBlank = "experiment"
+    seed: int = Field(0, ge=0, le=MAX_SEED)
     env: EnvConfig = Field(default_factory=EnvConfig)
     carla: CarlaConfig = Field(default_factory=CarlaConfig)
     vlm: VlmConfig = Field(default_factory=VlmConfig)
@@ -310,7 +382,7 @@ def describe_validation_error(exc: ValidationError) -> str:
         return f"unknown key {key!r}: remove it or check its spelling"
     got = first.get("input")
     shown = repr(got) if not isinstance(got, dict) else "a mapping"
-    return f"key {key!r}: {first['msg'].lower()} (got {shown})"
+    return f"key {key!r}: {first['msg'].removeprefix('Value error, ').lower()} (got {shown})"
 
 
 def dump_config(config: ExperimentConfig) -> str:

@@ -58,26 +58,30 @@ def run(args: argparse.Namespace) -> dict:
     from vlmrl.maps.compile import compile_lane_graph
     from vlmrl.maps.source import resolve_map
 
+    for flag, value in (("--pairs", args.pairs), ("--repeats", args.repeats)):
+        if value < 1:
+            raise UserError(f"{flag} must be at least 1, got {value}")
     map_arg = args.map or _default_map()
     source = resolve_map(map_arg)
-    repeats = max(1, args.repeats)
-    compile_s = _median_s(lambda: compile_lane_graph(source), repeats)
+    compile_s = _median_s(lambda: compile_lane_graph(source), args.repeats)
     with tempfile.TemporaryDirectory() as cache:
         load_map(map_arg, cache_dir=Path(cache))
         # A usable graph: the cached arrays plus the k-d tree that the first lookup builds.
         cache_s = _median_s(
-            lambda: load_map(map_arg, cache_dir=Path(cache)).nearest(np.zeros((1, 2))), repeats
+            lambda: load_map(map_arg, cache_dir=Path(cache)).nearest(np.zeros((1, 2))), args.repeats
         )
         graph = load_map(map_arg, cache_dir=Path(cache))
 
+    if len(graph.spawn_points) < 2:
+        raise UserError(f"map {graph.name!r} has {len(graph.spawn_points)} spawn points: routing needs two")
     rng = np.random.default_rng(args.seed)
     # Vehicle-like queries: near lane centres (sigma 1.5 m), heading along the lane give or take 15 degrees.
     picked = rng.integers(0, len(graph.points), 10_000)
     xy = graph.points[picked] + rng.normal(0.0, 1.5, (10_000, 2))
     yaw = graph.point_yaw[picked] + rng.normal(0.0, np.radians(15.0), 10_000)
     graph.nearest(xy)
-    nearest_s = _median_s(lambda: graph.nearest(xy), repeats)
-    nearest_yaw_s = _median_s(lambda: graph.nearest(xy, yaw), repeats)
+    nearest_s = _median_s(lambda: graph.nearest(xy), args.repeats)
+    nearest_yaw_s = _median_s(lambda: graph.nearest(xy, yaw), args.repeats)
 
     route_times, failed = [], 0
     for _ in range(args.pairs):

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 from vlmrl.core.errors import UserError
+from vlmrl.core.files import FIGURE_SUFFIXES, check_output_file
 
 MAP_HELP = "a shipped town name (see `vlmrl maps list`) or a path to any OpenDRIVE .xodr file"
 
@@ -40,10 +41,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     render = actions.add_parser("render", help="draw a map (and optionally a route) to a PNG")
     render.add_argument("map", metavar="MAP", help=MAP_HELP)
-    render.add_argument("-o", "--out", required=True, type=Path, metavar="FILE.png", help="image to write")
+    render.add_argument(
+        "-o",
+        "--out",
+        required=True,
+        type=Path,
+        metavar="FILE.png",
+        help="image to write (.png, .pdf, .svg, .jpg)",
+    )
     render.add_argument(
         "--route", nargs=2, metavar=("I", "J"), help="highlight the route between spawn points I, J"
     )
+    render.add_argument("--force", action="store_true", help="overwrite an existing image")
     render.set_defaults(func=_render)
 
     generate = actions.add_parser("generate", help="write the project's own towns as OpenDRIVE files")
@@ -51,6 +60,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--out", type=Path, default=None, help="output folder (default: the package's towns)"
     )
     generate.add_argument("--names", nargs="+", metavar="NAME", help="towns to generate (default: all)")
+    generate.add_argument(
+        "--force", action="store_true", help="overwrite .xodr files in --out that differ from the towns"
+    )
     generate.set_defaults(func=_generate)
 
 
@@ -111,10 +123,18 @@ def _endpoint(text: str) -> int | tuple[float, ...]:
         raise UserError(f"route end {text!r} is neither a spawn index nor a position x,y[,yaw_deg]") from None
 
 
+def _route_ends(start: str, goal: str) -> tuple[int | tuple[float, ...], int | tuple[float, ...]]:
+    """Both ends parsed; UserError when they are the same place (a route of no length)."""
+    ends = _endpoint(start), _endpoint(goal)
+    if ends[0] == ends[1]:
+        raise UserError(f"the route starts and ends at {start}: give two different points")
+    return ends
+
+
 def _route(args: argparse.Namespace) -> int:
     from vlmrl.maps import RoadOption, load_map, plan_route
 
-    plan = plan_route(load_map(args.map), _endpoint(args.start), _endpoint(args.goal))
+    plan = plan_route(load_map(args.map), *_route_ends(args.start, args.goal))
     options = [RoadOption(code).name for code in plan.options.tolist()]
     if args.json:
         waypoints = [[round(x, 3), round(y, 3)] for x, y in plan.waypoints.tolist()]
@@ -133,23 +153,23 @@ def _render(args: argparse.Namespace) -> int:
     from vlmrl.maps import load_map, plan_route
     from vlmrl.maps.render import render_map
 
+    out = check_output_file(args.out, "-o", args.force, FIGURE_SUFFIXES)
+    ends = _route_ends(*args.route) if args.route else None
     graph = load_map(args.map)
-    route = plan_route(graph, _endpoint(args.route[0]), _endpoint(args.route[1])) if args.route else None
+    route = plan_route(graph, *ends) if ends else None
     title = None
     if route is not None:
         title = f"{graph.name}: route {args.route[0]} -> {args.route[1]}, {route.length_m:.0f} m"
-    try:
-        path = render_map(graph, args.out, route, title)
-    except (OSError, ValueError) as exc:
-        raise UserError(f"cannot write {args.out}: {exc}") from None
-    print(f"wrote {path}")
+    print(f"wrote {render_map(graph, out, route, title)}")
     return 0
 
 
 def _generate(args: argparse.Namespace) -> int:
+    """The package's own towns folder is regenerated in place; in any other folder a different file of
+    a town's name is the user's, replaced only with --force."""
     from vlmrl.maps.generate import generate_towns
     from vlmrl.maps.source import TOWNS_DIR
 
-    for path in generate_towns(args.out or TOWNS_DIR, args.names):
+    for path in generate_towns(args.out or TOWNS_DIR, args.names, force=args.force or args.out is None):
         print(f"wrote {path}")
     return 0

@@ -434,7 +434,8 @@ class DrivingEnv(gym.Env):
         return info
 
     def vlm_frame(self) -> np.ndarray:
-        """The RGB top-down frame (H, W, 3) uint8 of the current step, for the VLM (computed once per step)."""
+        """The RGB top-down frame (H, W, 3) uint8 of the current step, for the VLM (computed once per step);
+        the snapshot's speeds draw the vehicles' motion trails."""
         if self._frame is None:
             snap = self.snapshot
             self._frame = self._frame_renderer.render(
@@ -442,6 +443,8 @@ class DrivingEnv(gym.Env):
                 float(snap.ego_yaw_rad),
                 self._ego_corners,
                 self._actor_corners,
+                float(snap.ego_speed_ms),
+                np.asarray(snap.actor_speed_ms, dtype=np.float64),
             )
         return self._frame
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from scenariogeneration import xodr
 
 from vlmrl.core.errors import UserError
+from vlmrl.core.files import check_output_dir
 
 TOWN_NAMES: tuple[str, ...] = ("grid_small", "grid_large", "multilane")
 
@@ -415,17 +416,26 @@ def town_xodr(name: str) -> bytes:
     return ('<?xml version="1.0" encoding="utf-8"?>\n' + text + "\n").encode("utf-8")
 
 
-def generate_towns(out_dir: Path, names: Iterable[str] | None = None) -> list[Path]:
-    """Write `<out_dir>/<name>.xodr` for each town (all of TOWN_NAMES by default) and return the paths."""
-    chosen = list(TOWN_NAMES if names is None else names)
+def generate_towns(out_dir: Path, names: Iterable[str] | None = None, force: bool = False) -> list[Path]:
+    """Write `<out_dir>/<name>.xodr` for each town (all of TOWN_NAMES by default) and return the paths.
+
+    Everything is checked before the first file is written: a file there with other bytes (a user's own
+    town of that name) is replaced only with `force`; one with the same bytes is simply rewritten."""
+    chosen = list(dict.fromkeys(TOWN_NAMES if names is None else names))
     unknown = [n for n in chosen if n not in TOWNS]
     if unknown:
         raise UserError(f"unknown town {unknown[0]!r}: choose from {', '.join(TOWN_NAMES)}")
     out_dir = Path(out_dir)
+    check_output_dir(out_dir, "--out")
+    files = {out_dir / f"{name}.xodr": town_xodr(name) for name in chosen}
+    if not force:
+        for path, data in files.items():
+            if path.exists() and (not path.is_file() or path.read_bytes() != data):
+                raise UserError(
+                    f"{path} exists and is not this version of the town: pass --force to overwrite it, "
+                    "or choose another --out"
+                )
     out_dir.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for name in chosen:
-        path = out_dir / f"{name}.xodr"
-        path.write_bytes(town_xodr(name))
-        paths.append(path)
-    return paths
+    for path, data in files.items():
+        path.write_bytes(data)
+    return list(files)

@@ -18,6 +18,7 @@ LANE_CHANGE_COST_M = (
 MIN_LANE_CHANGE_M = 10.0  # a lane change needs at least this much lane ahead of it
 LANE_CHANGE_LENGTH_M = 10.0  # distance over which the waypoints move across to the new lane
 WAYPOINT_SPACING_M = 1.0
+MAX_SNAP_M = 10.0  # a position farther than this (about three lane widths) from every lane is off the map
 
 Endpoint = int | tuple[float, float] | tuple[float, float, float]
 
@@ -81,6 +82,14 @@ def _locate(graph: LaneGraph, endpoint: Endpoint, role: str) -> _Place:
         raise UserError(f"{role} must be a spawn index or a position (x, y[, yaw_deg]), got {endpoint!r}")
     yaw = np.radians(pose[2:3]) if len(pose) == 3 else None
     found = graph.nearest(pose[None, :2], yaw)
+    off = float(found.distance_m[0])
+    if off > MAX_SNAP_M:
+        x0, y0, x1, y1 = (round(v) for v in graph.bounds)
+        raise UserError(
+            f"{role} position ({pose[0]:g}, {pose[1]:g}) is {off:.0f} m from the nearest lane of map "
+            f"{graph.name!r} (lanes span x {x0}..{x1}, y {y0}..{y1}): give a point within {MAX_SNAP_M:g} m "
+            "of a lane"
+        )
     return _Place(int(found.lane[0]), float(found.s[0]))
 
 

@@ -58,14 +58,18 @@ def resolve_map(name_or_path: str | Path) -> MapSource:
     arg = str(name_or_path)
     path = Path(arg).expanduser()
     looks_like_path = isinstance(name_or_path, Path) or path.suffix != "" or "/" in arg or "\\" in arg
-    if not looks_like_path:
-        shipped = TOWNS_DIR / f"{arg}.xodr"
-        if not shipped.is_file():
-            towns = ", ".join(shipped_towns()) or "none shipped"
-            raise UserError(
-                f"unknown map {arg!r}: give a shipped town ({towns}) or a path to an OpenDRIVE .xodr file"
-            )
+    shipped = TOWNS_DIR / f"{arg}.xodr"
+    if not looks_like_path and shipped.is_file():
         path = shipped
+    elif path.is_dir():
+        found = sorted(p.name for p in path.glob("*.xodr"))[:3]
+        inside = f" (it holds {', '.join(found)})" if found else ""
+        raise UserError(f"map {arg!r} is a folder{inside}: give an OpenDRIVE .xodr file in it")
+    elif not looks_like_path and not path.exists():
+        towns = ", ".join(shipped_towns()) or "none shipped"
+        raise UserError(
+            f"unknown map {arg!r}: give a shipped town ({towns}) or a path to an OpenDRIVE .xodr file"
+        )
     if not path.is_file():
         raise UserError(f"map file not found: {path} (give an existing OpenDRIVE .xodr file)")
     try:

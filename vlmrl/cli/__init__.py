@@ -5,7 +5,9 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from typing import NoReturn
 
+from vlmrl.config import MAX_SEED
 from vlmrl.core.errors import UserError
 
 # Each module exposes `register(subparsers)`, adding its sub-command(s) with `set_defaults(func=...)`.
@@ -24,9 +26,16 @@ COMMAND_MODULES = (
 )
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse with its errors as one line (what was wrong, where to read more) instead of the usage."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see `{self.prog} --help`)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser with every room's sub-commands."""
-    parser = argparse.ArgumentParser(
+    """The argument parser with every room's sub-commands (their parsers are `Parser`s too)."""
+    parser = Parser(
         prog="vlmrl",
         description="Safe-driving RL with vision-language-model rewards (VLM-RL) on an embedded simulator or CARLA.",
     )
@@ -44,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 0
     try:
+        check_seed(args)
         return int(args.func(args) or 0)
     except UserError as exc:
         print(f"vlmrl: error: {exc}", file=sys.stderr)
@@ -51,6 +61,14 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("vlmrl: interrupted", file=sys.stderr)
         return 130
+
+
+def check_seed(args: argparse.Namespace) -> None:
+    """UserError unless a command's `--seed` lies in 0..MAX_SEED: checked here once for every command,
+    since numpy rejects a negative seed only deep inside the run."""
+    seed = getattr(args, "seed", None)
+    if seed is not None and not 0 <= seed <= MAX_SEED:
+        raise UserError(f"--seed {seed}: a seed is a whole number from 0 to {MAX_SEED}")
 
 
 if __name__ == "__main__":

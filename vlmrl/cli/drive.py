@@ -46,6 +46,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--video", default=None, metavar="OUT.mp4|OUT.gif", help="record BEV masks + RGB frame"
     )
+    parser.add_argument("--force", action="store_true", help="overwrite an existing --video file")
     parser.add_argument("--json", action="store_true", help="print one JSON object with episodes and summary")
     parser.set_defaults(func=run)
 
@@ -62,6 +63,8 @@ def check_args(args: argparse.Namespace) -> None:
         raise UserError(f"--episodes must be at least 1, got {args.episodes}")
     if (args.start is None) != (args.goal is None):
         raise UserError("give --start and --goal together (two spawn indices), or neither")
+    if args.start is not None and args.start == args.goal:
+        raise UserError(f"--start and --goal are both spawn point {args.start}: give two different points")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -69,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
     check_args(args)
     from vlmrl.envs.video import check_video_path
 
-    video_path = check_video_path(args.video) if args.video else None
+    video_path = check_video_path(args.video, args.force) if args.video else None
 
     import numpy as np
     from tqdm import tqdm
@@ -130,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
         "policy": args.policy,
     }
     if args.json:
-        print(json.dumps({"episodes": episodes, "summary": summary}))
+        video = {"video": str(video_path)} if video_path else {}
+        print(json.dumps({"episodes": episodes, "summary": summary, **video}))
     else:
         for i, e in enumerate(episodes):
             print(

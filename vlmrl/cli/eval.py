@@ -107,14 +107,6 @@ def traffic_list(values: list[str]) -> tuple[str, ...]:
     return tuple(part.strip() for value in values for part in value.split(",") if part.strip())
 
 
-def check_out_dir(out: Path, force: bool) -> Path:
-    """The folder eval.json goes into: UserError if it cannot be written or would be overwritten."""
-    check_output_dir(out, "--out")
-    if (out / EVAL_FILE).exists() and not force:
-        raise UserError(f"{out / EVAL_FILE} exists: pass --force to overwrite it, or choose another --out")
-    return out
-
-
 def run(args: argparse.Namespace) -> int:
     """Check every input, run the episodes, print the table and write eval.json."""
     check_args(args)
@@ -147,7 +139,8 @@ def run(args: argparse.Namespace) -> int:
         if checkpoint is None or not Path(args.target).is_dir():
             raise UserError("--out is required unless the target is a run folder (default RUN_DIR/eval)")
         args.out = checkpoint.run_dir / "eval"
-    out = check_out_dir(args.out, args.force)
+    out = args.out
+    check_output_dir(out, "--out", writes=(EVAL_FILE, TIMING_FILE), force=args.force)
 
     from vlmrl.eval.protocol import check_policy, evaluation_document, map_routes, plan_tasks, run_tasks
     from vlmrl.worlds import check_world

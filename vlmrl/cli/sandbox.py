@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from vlmrl.vlm.sandbox import SANDBOX_KEY, SANDBOX_NAME, accepts_sandbox
@@ -25,7 +26,8 @@ def add_train_parser(subparsers: argparse._SubParsersAction) -> None:
         "contrastively against the frozen all-MiniLM-L6-v2 caption embeddings. Writes a model folder "
         "usable as --model / vlm.model.",
     )
-    parser.add_argument("--out", required=True, metavar="DIR", help="model folder to write")
+    parser.add_argument("--out", required=True, type=Path, metavar="DIR", help="model folder to write")
+    parser.add_argument("--force", action="store_true", help="overwrite the model in an existing --out")
     parser.add_argument("--seed", type=int, default=0, help="seed of scenes, captions and initial weights")
     parser.add_argument("--minutes", type=float, default=40.0, help="training time budget (default 40)")
     parser.add_argument(
@@ -117,15 +119,30 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> None:
 def run_train(args: argparse.Namespace) -> int:
     """Train the offline VLM into a new model folder."""
     from vlmrl.core.errors import UserError
+    from vlmrl.core.files import check_output_dir
     from vlmrl.maps import shipped_towns
+    from vlmrl.maps.source import resolve_map
+    from vlmrl.vlm.sandbox.model import WEIGHTS_FILE
+    from vlmrl.vlm.weights import FOLDER_CONFIG
 
-    if args.minutes <= 0 or (args.steps is not None and args.steps < 1) or args.batch < 2:
-        raise UserError("--minutes must be positive, --steps at least 1 and --batch at least 2")
+    if not (math.isfinite(args.minutes) and args.minutes > 0):
+        raise UserError(f"--minutes must be a positive finite number, got {args.minutes}")
+    if (args.steps is not None and args.steps < 1) or args.batch < 2:
+        raise UserError("--steps must be at least 1 and --batch at least 2")
+    if args.threads is not None and args.threads < 1:
+        raise UserError(f"--threads must be at least 1, got {args.threads}")
     towns = args.towns.split(",") if args.towns else [t for t in shipped_towns() if t != args.held_out]
+    if any(not town.strip() for town in towns):
+        raise UserError(f"--towns {args.towns!r} has an empty name: separate town names with single commas")
     if args.held_out in towns:
         raise UserError(f"--held-out {args.held_out} is also a training town: leave it out of --towns")
     if not towns:
         raise UserError("no training towns: give --towns")
+    try:
+        resolve_map(args.held_out)
+    except UserError as exc:
+        raise UserError(f"--held-out: {exc}") from None
+    check_output_dir(args.out, "--out", writes=(FOLDER_CONFIG, WEIGHTS_FILE), force=args.force)
     import torch
 
     from vlmrl.maps import load_map

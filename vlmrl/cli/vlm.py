@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from vlmrl.cli.sandbox import add_calibrate_parser, add_eval_parser, add_train_parser
@@ -37,7 +38,12 @@ def add_score_command(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "images", nargs="+", metavar="IMAGE", help="image files or folders of images, in order"
     )
-    parser.add_argument("--model", default=vlm_defaults.model, help="model name, folder or checkpoint")
+    parser.add_argument(
+        "--model",
+        default=vlm_defaults.model,
+        help=f"model name, folder or checkpoint (default {vlm_defaults.model}, the offline model the configs "
+        "use; OpenCLIP by ARCH/TAG, e.g. ViT-bigG-14/laion2b_s39b_b160k, the paper's)",
+    )
     parser.add_argument("--pos", default=vlm_defaults.positive_goal, help="positive language goal")
     parser.add_argument("--neg", default=vlm_defaults.negative_goal, help="negative language goal")
     parser.add_argument(
@@ -53,19 +59,32 @@ def add_score_command(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch", type=int, default=vlm_defaults.batch_size, help="images per encoder batch")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plot", type=Path, metavar="OUT.png", help="draw the scores over the sequence")
+    parser.add_argument("--force", action="store_true", help="overwrite an existing --plot file")
     parser.set_defaults(func=run_score)
 
 
 def run_score(args: argparse.Namespace) -> int:
     """Score images against a goal pair; print the table, optionally plot it."""
     from vlmrl.core.errors import UserError
+    from vlmrl.core.files import FIGURE_SUFFIXES, check_output_file
     from vlmrl.eval.workbench import encode_frames, image_paths, plot_scores, read_rgb, score_goals
     from vlmrl.vlm import load_encoder
 
+    for flag, goal in (("--pos", args.pos), ("--neg", args.neg)):
+        if not goal.strip():
+            raise UserError(f'{flag} is empty: give a language goal, e.g. {flag} "a clear road"')
     if not 0.0 <= args.alpha <= 1.0:
         raise UserError(f"--alpha {args.alpha}: must lie in [0, 1]")
+    if not (math.isfinite(args.theta_min) and math.isfinite(args.theta_max)):
+        raise UserError(
+            f"--theta-min {args.theta_min} and --theta-max {args.theta_max} must be finite numbers"
+        )
     if not args.theta_min < args.theta_max:
         raise UserError(f"--theta-min {args.theta_min} must be below --theta-max {args.theta_max}")
+    if args.batch < 1:
+        raise UserError(f"--batch must be at least 1, got {args.batch}")
+    if args.plot:
+        check_output_file(args.plot, "--plot", args.force, FIGURE_SUFFIXES)
     paths = image_paths(args.images)
     frames = [read_rgb(p) for p in paths]
     encoder = load_encoder(args.model, device=args.device, batch_size=args.batch)

@@ -8,24 +8,22 @@ import cv2
 import numpy as np
 
 from vlmrl.core.errors import UserError
+from vlmrl.core.files import check_output_file
 
 GIF_STRIDE = 3  # a gif keeps every 3rd frame (5 fps) so that it stays small
+VIDEO_SUFFIXES = (".mp4", ".gif")
 
 
-def check_video_path(path: str) -> Path:
-    """The output path if it ends in .mp4 or .gif and its folder exists."""
-    out = Path(path)
-    if out.suffix.lower() not in (".mp4", ".gif"):
-        raise UserError(f"--video {path}: the file must end in .mp4 or .gif")
-    if not out.parent.exists():
-        raise UserError(f"--video {path}: folder {out.parent} does not exist")
-    return out
+def check_video_path(path: str, force: bool = False) -> Path:
+    """The output path if a video can be written there (.mp4 or .gif; an existing file only with `force`)."""
+    return check_output_file(Path(path), "--video", force, VIDEO_SUFFIXES)
 
 
 class VideoWriter:
     """Collects RGB frames (H,W,3) uint8 and writes them at `fps` when closed."""
 
     def __init__(self, path: Path, fps: float) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.fps = fps
         self._mp4: cv2.VideoWriter | None = None

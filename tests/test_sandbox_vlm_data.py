@@ -18,7 +18,14 @@ from vlmrl.sandbox.captions import (
     normalise,
 )
 from vlmrl.sandbox.evaluate import load_goals, roc_auc
-from vlmrl.sandbox.scenes import PASSING_DISTANCE_M
+from vlmrl.sandbox.scenes import (
+    EGO_HALF_LENGTH_M,
+    FOLLOW_GAP_M,
+    IMMINENT_GAP_M,
+    PASSING_DISTANCE_M,
+    QUEUE_MAX_SPEED_MS,
+    SAFE_TTC_S,
+)
 from vlmrl.sim.collisions import boxes_overlap
 
 
@@ -111,9 +118,16 @@ def test_scenes_set_up_the_situation_they_are_labelled_with(sampler):
                 scene = sampler.sample(situation, place, rng)
                 assert scene.place == place
                 assert _ego_and_nearest(scene)[0], situation.name
-            for situation in IMMINENT:
-                overlaps, distance = _ego_and_nearest(sampler.sample(situation, place, rng))
-                assert not overlaps and distance < 7.0, situation.name
+            for situation in IMMINENT:  # closing at 3 m/s or more, the partner (first) in reach
+                scene = sampler.sample(situation, place, rng)
+                overlaps, _ = _ego_and_nearest(scene)
+                reach = 2 * EGO_HALF_LENGTH_M[1] + IMMINENT_GAP_M[1]
+                assert not overlaps and np.linalg.norm(scene.actor_xy[0] - scene.ego_xy) < reach
+                assert scene.ego_speed_ms + scene.actor_speed_ms[0] >= 3.0, situation.name
+            following = sampler.sample(Situation.FOLLOWING, place, rng)  # closing slower than gap / 2.5 s
+            assert following.ego_speed_ms - following.actor_speed_ms[0] <= FOLLOW_GAP_M[1] / SAFE_TTC_S
+            queued = sampler.sample(Situation.QUEUED, place, rng)
+            assert queued.ego_speed_ms <= QUEUE_MAX_SPEED_MS
             overlaps, distance = _ego_and_nearest(sampler.sample(Situation.TRAFFIC, place, rng))
             assert not overlaps and distance >= 10.0
             passing = sampler.sample(Situation.PASSING, place, rng)

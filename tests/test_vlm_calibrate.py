@@ -42,12 +42,13 @@ def test_json_window_is_the_two_medians(capsys):
     assert theta_min == pytest.approx(np.median(scores["collision"]), abs=1e-9)
     assert theta_min == pair["medians"]["collision"]
     assert theta_max == pytest.approx(np.median(scores["close_traffic"]), abs=1e-9)
-    for kind in ("close_traffic", "imminent"):
+    for kind in ("close_traffic", "imminent", "last_second"):
         share = pair["fractions"][kind]
         assert share["below_theta_min"] == pytest.approx(np.mean(scores[kind] < theta_min))
         assert share["above_theta_max"] == pytest.approx(np.mean(scores[kind] > theta_max))
     normalised = (np.clip(scores["imminent"], theta_min, theta_max) - theta_min) / (theta_max - theta_min)
     assert pair["median_normalised"]["imminent"] == pytest.approx(np.median(normalised))
+    assert len(scores["last_second"]) >= len(scores["imminent"])  # the last 15 steps hold the last 3
     # The printed overrides load into a valid config whose reward carries the window.
     sets = _sets(shlex.split(pair["config"]["command_line"]))
     assert sets == pair["config"]["sets"]
@@ -98,7 +99,7 @@ class _StubEncoder:
 
 
 def _frames(**red: int) -> dict[str, np.ndarray]:
-    kinds = ("collision", "imminent", "clear", "safe_traffic", "close_traffic")
+    kinds = ("collision", "imminent", "last_second", "clear", "safe_traffic", "close_traffic")
     return {k: np.full((3 if k in red else 0, 4, 4, 3), red.get(k, 0), np.uint8) for k in kinds}
 
 

@@ -22,7 +22,7 @@ from vlmrl.rewards import create_reward_method
 from vlmrl.sandbox.evaluate import ROLLOUT_EPISODES_PER_CRASH, GoalPair, rollout_frames
 
 METHOD = "vlm_rl"
-KINDS = ("collision", "imminent", "close_traffic", "safe_traffic", "clear")
+KINDS = ("collision", "imminent", "last_second", "close_traffic", "safe_traffic", "clear")
 PAPER_PAIR = GoalPair("paper", POSITIVE_GOAL, NEGATIVE_GOAL)
 
 
@@ -109,7 +109,7 @@ def _calibrate_pair(encoder: Encoder, embeddings: dict[str, np.ndarray], pair: G
             "below_theta_min": float(np.mean(scores[kind] < theta_min)),
             "above_theta_max": float(np.mean(scores[kind] > theta_max)),
         }
-        for kind in ("close_traffic", "imminent")
+        for kind in ("close_traffic", "imminent", "last_second")
         if kind in scores
     }
     row["median_normalised"] = {kind: float(np.median(n)) for kind, n in normalised.items()}

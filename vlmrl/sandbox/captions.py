@@ -113,6 +113,15 @@ GROUPS: tuple[CaptionGroup, ...] = (
             "{Cars|Vehicles} {pass|drive past} each other {safely|in their own lanes}",
             "{The ego car|Our car|The red car} {waits|yields} while {a crossing car|another car|crossing traffic} goes {by|through}",
             "A {car|vehicle} {nearby|close by|next to the ego car} {stays|keeps} in its own lane",
+            "{An oncoming car|A car in the other lane} {passes|goes by} {slowly|at low speed|safely} {beside|next to} {the ego car|our car|the red car}",
+        ),
+    ),
+    CaptionGroup(
+        (Situation.FOLLOWING, Situation.QUEUED, Situation.PASSING),
+        (
+            "{A car|Another car|A vehicle} is close by but {not on a collision course|will not hit us|poses no danger}",
+            "{Close|Nearby|Dense} traffic {moves|flows} safely{| around the ego car}",
+            "{Cars|Vehicles} are {near|close to} each other but {nobody is speeding|all are moving slowly|there is room to brake}",
         ),
     ),
     CaptionGroup(
@@ -128,6 +137,9 @@ GROUPS: tuple[CaptionGroup, ...] = (
             "{The ego car|Our car|The red car} follows {a|another|the blue} {car|vehicle} at a safe {gap|distance}",
             "{Following|Driving behind} {a|another} {car|vehicle} {with enough space|at a safe distance|with a good gap}",
             "A {car|vehicle} drives {ahead|in front} with {a safe|a comfortable|enough} {gap|distance} to the ego car",
+            "{The ego car|Our car|The red car} {keeps|holds} a safe {gap|distance} {to|behind} the {car|vehicle} ahead",
+            "{Both cars|The two cars} {move|drive} at {the same|a similar} speed {with a safe gap|with space between them|one behind the other}",
+            "{Slowly|Calmly|Gently} following {a|another|the} {car|vehicle} {ahead|in front}",
         ),
     ),
     CaptionGroup(
@@ -137,6 +149,8 @@ GROUPS: tuple[CaptionGroup, ...] = (
             "{Waiting|Stopped|Queued} in a {line|queue|row} of {cars|vehicles}",
             "A {short|slow} {queue|line} of {cars|vehicles} {waiting|standing still} {in traffic|in the lane}",
             "Bumper to bumper traffic{| ahead of the ego car}",
+            "{The ego car|Our car|The red car} {crawls|creeps|inches} {forward |}behind {a|another|the} {car|vehicle} {ahead|in front}",
+            "{Slow|Stop-and-go|Crawling} traffic {with short gaps|in the lane|at low speed}",
         ),
     ),
     CaptionGroup(
@@ -153,6 +167,8 @@ GROUPS: tuple[CaptionGroup, ...] = (
             "{Two cars|Two vehicles|The ego car and another car} are about to {crash|collide|hit each other}",
             "{The ego car|Our car|The red car} is {seconds away from|on the verge of|about to be in} {a crash|a collision|an accident}",
             "{A near miss|A close call|Danger}: {the cars are|the vehicles are|two cars are} {almost|nearly} touching",
+            "{A fast|A speeding} {car|vehicle} is {about to hit|closing in on|heading straight for} another {car|vehicle}",
+            "{There is|There's} no {room|time} left to {brake|stop} before {a crash|the collision|the impact}",
         ),
     ),
     CaptionGroup(
@@ -168,6 +184,9 @@ GROUPS: tuple[CaptionGroup, ...] = (
         (
             "{The ego car|Our car|The red car} is about to {rear-end|run into|bump into the back of} {the|a} {car|vehicle} {ahead|in front}",
             "About to hit the {back|rear} of the {car|vehicle} {ahead|in front}",
+            "{The ego car|Our car|The red car} is about to hit the {stopped|slower|slow} {car|vehicle} {ahead|in front}",
+            "{The ego car|Our car|The red car} {is closing in on|is racing toward|speeds toward} the {car|vehicle} ahead {too fast|without braking|far too quickly}",
+            "{Too fast|Going too fast|Driving too fast} to stop {before|behind} the {car|vehicle} {ahead|in front}",
         ),
     ),
     CaptionGroup(

@@ -6,7 +6,8 @@ followed at a safe gap, or passing close by in another lane). The danger score o
 sim(frame, negative goal) - sim(frame, positive goal), the CLG score with its sign flipped, so an AUC of
 1 means every danger frame scores above every clear-road frame. `auc_vs_safe_traffic` and, on
 rollouts, `auc_vs_close_traffic` are the harder checks a reward needs too: danger against traffic that
-is not dangerous.
+is not dangerous; `auc_imminent_vs_close_traffic` and `auc_last_second_vs_close_traffic` ask it of the
+frames just before a real crash alone, the ones a reward must slow the car on.
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ ROLLOUT_EPISODES_PER_CRASH = 5  # give up after this many episodes per wanted co
 ROLLOUT_MAX_STEPS = 1500
 ROLLOUT_CAP = 300
 HARMLESS_ROLLOUT_KINDS = ("clear", "safe_traffic", "close_traffic")
+IMMINENT_STEPS = 3  # rollout frames before a crash that count as imminent (0.07-0.2 s at 15 Hz)
+LAST_SECOND_STEPS = 15  # rollout frames of the last second before a crash (imminent ones included)
 
 
 @dataclass(frozen=True)
@@ -101,8 +104,8 @@ def evaluation_frames(
 
 def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -> dict[str, np.ndarray]:
     """Frames of real simulator episodes in dense traffic whose ego turns reckless (the autopilot's steering
-    at full throttle) after a random delay: the collision step, the 3 steps before it (imminent), and
-    every 5th step with no crash in the next 3 s and no vehicle within 30 m (clear), the nearest 10-25 m
+    at full throttle) after a random delay: the collision step, the 3 steps before it (imminent), the 15
+    before it (last second), and every 5th step with no crash in the next 3 s and no vehicle within 30 m (clear), the nearest 10-25 m
     away (safe traffic) or, while the autopilot still drives, 3-10 m away (close traffic: oncoming cars,
     waiting beside crossing traffic); the three harmless kinds capped at 300 frames each."""
     from vlmrl.core.state import CollisionKind, Termination
@@ -115,6 +118,7 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
     kept: dict[str, list[np.ndarray]] = {
         "collision": [],
         "imminent": [],
+        "last_second": [],
         "clear": [],
         "safe_traffic": [],
         "close_traffic": [],
@@ -141,11 +145,12 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
                 )
                 if vehicle_crash:
                     kept["collision"].append(frame)
-                    kept["imminent"].extend(recent[-3:])
+                    kept["imminent"].extend(recent[-IMMINENT_STEPS:])
+                    kept["last_second"].extend(recent)
                     crash_step = step
                     bar.update(1)
                 break
-            recent = (recent + [frame])[-3:]
+            recent = (recent + [frame])[-LAST_SECOND_STEPS:]
             if step % 5 == 0:
                 snap = env.snapshot
                 offsets = np.asarray(snap.actor_xy, dtype=np.float64) - np.asarray(snap.ego_xy)
@@ -216,7 +221,8 @@ def evaluate(
 
 def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negative: np.ndarray) -> dict:
     """AUCs of the danger score for danger (collision + imminent), collision and imminent frames against
-    clear-road frames, and danger against safe and against close traffic; a missing set gives None."""
+    clear-road frames, danger against safe and against close traffic, and imminent and last-second
+    frames against close traffic; a missing set gives None."""
     score = {k: None if e is None or not len(e) else e @ negative - e @ positive for k, e in sets.items()}
     danger = [score[k] for k in ("collision", "imminent") if score[k] is not None]
     score["danger"] = np.concatenate(danger) if danger else None
@@ -233,6 +239,8 @@ def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negat
         "auc_imminent": auc("imminent", "clear"),
         "auc_vs_safe_traffic": auc("danger", "safe_traffic"),
         "auc_vs_close_traffic": auc("danger", "close_traffic"),
+        "auc_imminent_vs_close_traffic": auc("imminent", "close_traffic"),
+        "auc_last_second_vs_close_traffic": auc("last_second", "close_traffic"),
     }
 
 

@@ -1,6 +1,10 @@
 """Synthetic labelled scenes on a real road network: the ego and other vehicle boxes placed on LaneGraph
 lanes to set up one `Situation` (a rear-end crash, a car close ahead, an empty road, ...), rendered with
 the simulator's own RGB frame renderer, so training and reward-time frames look the same.
+
+Every vehicle gets a speed, which the frame shows as a trail behind it, and gap and speed agree with the
+label: an imminent collision closes at 3 m/s or more and makes contact within IMMINENT_TTC_S, while a
+followed or queued vehicle ahead would take at least SAFE_TTC_S to be reached.
 """
 
 from __future__ import annotations
@@ -11,16 +15,25 @@ import numpy as np
 
 from vlmrl.core.geometry import box_corners
 from vlmrl.render.frame import FrameRenderer
-from vlmrl.sandbox.captions import COLLISIONS, IMMINENT, Place, Situation
+from vlmrl.sandbox.captions import COLLISIONS, Place, Situation
 from vlmrl.sim.collisions import boxes_overlap
 
 EGO_HALF_LENGTH_M = (2.1, 2.6)  # ranges sampled per scene, around the sim's car sizes
 HALF_WIDTH_M = (0.85, 1.1)
 OVERLAP_M = (0.05, 1.0)  # box overlap of a collision (15 Hz contact detection leaves well under 1 m)
-IMMINENT_GAP_M = (0.15, 1.2)
+IMMINENT_TTC_S = (0.05, 1.0)  # time to contact of an imminent collision
+IMMINENT_GAP_M = (0.15, 16.0)  # its bumper gap (closing speed x time to contact), kept in view
+IMMINENT_BEHIND_GAP_M = 3.5  # a car about to hit the ego from behind (the frame shows 7 m behind)
+IMMINENT_SIDE_GAP_M = 9.0  # a car about to hit the ego's flank (the frame shows 14 m to each side)
+SWIPE_GAP_M = (0.15, 1.2)  # sideways gap of an imminent sideswipe
+SAFE_TTC_S = 2.5  # a followed or queued vehicle is closed on no faster than gap / SAFE_TTC_S
+QUEUE_MAX_SPEED_MS = 1.5
+WAITING_MAX_SPEED_MS = 2.0  # the ego's speed while a car crosses ahead of it
 QUEUE_GAP_M = (1.6, 3.5)
 FOLLOW_GAP_M = (4.5, 14.0)
 TRAFFIC_MIN_DISTANCE_M = 11.0  # centre distance of a "keeps its distance" vehicle from the ego
+CLEAR_PATH_S = 1.5  # distant traffic leaves the ego's lane ahead free for this many seconds of its speed
+PATH_HALF_WIDTH_M = 2.5
 PASSING_DISTANCE_M = (2.5, 11.0)  # centre distance of a vehicle passing in another lane
 PASSING_CLEARANCE_M = (1.4, 2.0)  # least box-to-box gap of a passing vehicle: alongside, crossing
 VEHICLE_SPACING_M = 6.0
@@ -40,6 +53,8 @@ class Scene:
     actor_extent: np.ndarray  # (A, 2)
     situation: Situation
     place: Place
+    ego_speed_ms: float = 0.0
+    actor_speed_ms: np.ndarray | None = None  # (A,); None: all at rest
 
 
 @dataclass(frozen=True)
@@ -77,7 +92,9 @@ class SceneSampler:
         """The RGB frame (224, 224, 3) uint8 of a scene."""
         ego = box_corners(scene.ego_xy, np.array([scene.ego_yaw_rad]), scene.ego_extent[None])[0]
         others = box_corners(scene.actor_xy, scene.actor_yaw_rad, scene.actor_extent)
-        return self.renderer.render(scene.ego_xy, scene.ego_yaw_rad, ego, others)
+        return self.renderer.render(
+            scene.ego_xy, scene.ego_yaw_rad, ego, others, scene.ego_speed_ms, scene.actor_speed_ms
+        )
 
     def sample(self, situation: Situation, place: Place, rng: np.random.Generator) -> Scene:
         """A scene of `situation` with the ego on a lane of `place` (a road when the map has no junctions)."""
@@ -102,70 +119,147 @@ class SceneSampler:
             ego = self._off_road(ego, rng)
             if ego is None:
                 return None
-        actors = self._partners(situation, ego, ego_extent, rng)
-        if actors is None:
+        made = self._partners(situation, ego, ego_extent, rng)
+        if made is None:
             return None
+        actors, ego_speed = made
         if situation not in (Situation.CLEAR, Situation.OFF_ROAD) and rng.random() < 0.5:
-            actors += self._distant_traffic(ego, actors, int(rng.integers(1, 4)), rng)
+            actors += self._distant_traffic(ego, ego_speed, actors, int(rng.integers(1, 4)), rng)
         if situation == Situation.TRAFFIC:
-            actors += self._distant_traffic(ego, actors, int(rng.integers(1, 5)), rng)
+            actors += self._distant_traffic(ego, ego_speed, actors, int(rng.integers(1, 5)), rng)
             if not actors:
                 return None
         if actors:
             actor_xy = np.array([a[0] for a in actors])
             actor_yaw = np.array([a[1] for a in actors])
             actor_extent = np.array([a[2] for a in actors])
+            actor_speed = np.array([a[3] for a in actors])
         else:
             actor_xy, actor_yaw, actor_extent = np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2))
+            actor_speed = np.zeros(0)
         touching = _overlaps_ego(ego, ego_extent, actor_xy, actor_yaw, actor_extent)
         if touching.any() != (situation in COLLISIONS) or touching[1:].any():
             return None  # a curve or the wobble made a near miss touch (or a crash miss): draw again
-        return Scene(ego.xy, float(ego.yaw), ego_extent, actor_xy, actor_yaw, actor_extent, situation, place)
+        return Scene(
+            ego.xy,
+            float(ego.yaw),
+            ego_extent,
+            actor_xy,
+            actor_yaw,
+            actor_extent,
+            situation,
+            place,
+            float(ego_speed),
+            actor_speed,
+        )
 
-    def _partners(self, situation: Situation, ego: Pose, ego_extent: np.ndarray, rng) -> list | None:
-        """The vehicles that make the situation (an empty list for clear road, traffic and off-road)."""
+    def _partners(self, situation: Situation, ego: Pose, ego_extent: np.ndarray, rng) -> tuple | None:
+        """(the vehicles that make the situation, each (xy, yaw, extent, speed), and the ego's speed): no
+        vehicles for clear road, traffic and off-road; None when they do not fit here."""
         extent = np.array([rng.uniform(*EGO_HALF_LENGTH_M), rng.uniform(*HALF_WIDTH_M)])
         if situation in (Situation.CLEAR, Situation.TRAFFIC, Situation.OFF_ROAD):
-            return []
+            return [], _cruise_speed(rng)
         if situation == Situation.FOLLOWING:
-            return self._along(ego, ego_extent, extent, rng.uniform(*FOLLOW_GAP_M), rng, wobble_deg=3.0)
+            gap, lead = rng.uniform(*FOLLOW_GAP_M), _traffic_speed(rng)
+            ego_speed = max(lead + rng.uniform(-3.0, gap / SAFE_TTC_S), 0.0)
+            actors = self._along(ego, ego_extent, extent, gap, lead, rng, wobble_deg=3.0)
+            return None if actors is None else (actors, ego_speed)
         if situation == Situation.QUEUED:
-            return self._queue(ego, ego_extent, rng)
+            ego_speed = rng.uniform(0.0, QUEUE_MAX_SPEED_MS) if rng.random() < 0.5 else 0.0
+            actors = self._queue(ego, ego_extent, ego_speed, rng)
+            return None if actors is None else (actors, ego_speed)
         if situation == Situation.PASSING:
             return self._passing(ego, ego_extent, rng)
-        gap = rng.uniform(*IMMINENT_GAP_M) if situation in IMMINENT else -rng.uniform(*OVERLAP_M)
-        if situation in (Situation.COLLISION_REAR, Situation.IMMINENT_REAR):
-            behind = rng.random() < (0.4 if situation == Situation.COLLISION_REAR else 0.25)
-            return self._along(ego, ego_extent, extent, gap, rng, wobble_deg=8.0, behind=behind)
-        if situation in (Situation.COLLISION_SIDE, Situation.IMMINENT_SIDE):
-            return [_side(ego, ego_extent, extent, gap, rng)]
-        return [_head_on(ego, ego_extent, extent, gap, rng)]
+        if situation in COLLISIONS:
+            return self._crash(situation, ego, ego_extent, extent, rng)
+        return self._imminent(situation, ego, ego_extent, extent, rng)
 
-    def _along(self, ego: Pose, ego_extent, extent, gap: float, rng, wobble_deg: float, behind: bool = False):
-        """A vehicle on the ego's lane path, `gap` metres bumper to bumper ahead (or behind) of it."""
+    def _crash(self, situation: Situation, ego: Pose, ego_extent, extent, rng) -> tuple | None:
+        """A vehicle overlapping the ego; the one that struck moves at 2-30 m/s, the one struck at 0-6 m/s."""
+        gap, strike, struck = -rng.uniform(*OVERLAP_M), rng.uniform(2.0, 30.0), rng.uniform(0.0, 6.0)
+        if situation == Situation.COLLISION_REAR:
+            behind = rng.random() < 0.4
+            other = strike if behind else struck
+            actors = self._along(ego, ego_extent, extent, gap, other, rng, wobble_deg=8.0, behind=behind)
+            return None if actors is None else (actors, struck if behind else strike)
+        if situation == Situation.COLLISION_SIDE:
+            kind = _side_kind(rng)
+            ego_speed, other = {
+                "hit_side": (struck, strike),
+                "hits_side": (strike, struck),
+                "swipe": (strike, max(strike + rng.uniform(-3.0, 3.0), 0.0)),
+            }[kind]
+            return [_side(ego, ego_extent, extent, gap, kind, other, rng)], ego_speed
+        return [_head_on(ego, ego_extent, extent, gap, rng.uniform(2.0, 15.0), rng)], strike
+
+    def _imminent(self, situation: Situation, ego: Pose, ego_extent, extent, rng) -> tuple | None:
+        """A vehicle that touches the ego within IMMINENT_TTC_S: closing at 3-10 m/s (half of the scenes) or
+        10-32 m/s over a gap of closing speed x time to contact (a sideswipe: a small sideways gap)."""
+        ttc = rng.uniform(*IMMINENT_TTC_S)
+        closing = rng.uniform(3.0, 10.0) if rng.random() < 0.5 else rng.uniform(10.0, 32.0)
+        slow = rng.uniform(0.0, 6.0) if rng.random() < 0.5 else 0.0
+        gap = float(np.clip(closing * ttc, *IMMINENT_GAP_M))
+        if situation == Situation.IMMINENT_REAR:
+            if rng.random() < 0.25:  # the ego about to be hit from behind
+                gap = min(gap, IMMINENT_BEHIND_GAP_M)
+                actors = self._along(ego, ego_extent, extent, gap, slow + closing, rng, 8.0, behind=True)
+                return None if actors is None else (actors, slow)
+            actors = self._along(ego, ego_extent, extent, gap, slow, rng, wobble_deg=8.0)
+            return None if actors is None else (actors, slow + closing)
+        if situation == Situation.IMMINENT_SIDE:
+            kind = _side_kind(rng)
+            if kind == "swipe":
+                moving = rng.uniform(3.0, 20.0)
+                other = max(moving + rng.uniform(-3.0, 3.0), 0.0)
+                return [_side(ego, ego_extent, extent, rng.uniform(*SWIPE_GAP_M), kind, other, rng)], moving
+            if kind == "hit_side":  # the other's front toward the ego's flank
+                gap = min(gap, IMMINENT_SIDE_GAP_M)
+                return [_side(ego, ego_extent, extent, gap, kind, closing, rng)], rng.uniform(0.0, 10.0)
+            return [_side(ego, ego_extent, extent, gap, kind, rng.uniform(0.0, 8.0), rng)], closing
+        other = rng.uniform(2.0, min(12.0, closing))
+        return [_head_on(ego, ego_extent, extent, gap, other, rng)], closing - other
+
+    def _along(
+        self,
+        ego: Pose,
+        ego_extent,
+        extent,
+        gap: float,
+        speed: float,
+        rng,
+        wobble_deg: float,
+        behind: bool = False,
+    ) -> list | None:
+        """A vehicle moving at `speed` on the ego's lane path, `gap` metres bumper to bumper ahead (or
+        behind) of it."""
         distance = ego_extent[0] + extent[0] + gap
         pose = self._advance(ego.lane, ego.s, -distance if behind else distance, rng)
         if pose is None:
             return None
         xy = pose.xy + _right(pose.yaw) * rng.normal(0.0, 0.25)
-        return [(xy, pose.yaw + np.deg2rad(rng.normal(0.0, wobble_deg)), extent)]
+        return [(xy, pose.yaw + np.deg2rad(rng.normal(0.0, wobble_deg)), extent, speed)]
 
-    def _queue(self, ego: Pose, ego_extent, rng):
-        """One to three vehicles ahead, each a short gap behind the next."""
+    def _queue(self, ego: Pose, ego_extent, ego_speed: float, rng):
+        """One to three vehicles ahead, each a short gap behind the next, crawling about as slowly as the
+        ego (never reached sooner than SAFE_TTC_S)."""
         actors, front, s, lane = [], ego_extent[0], ego.s, ego.lane
         for _ in range(int(rng.integers(1, 4))):
             extent = np.array([rng.uniform(*EGO_HALF_LENGTH_M), rng.uniform(*HALF_WIDTH_M)])
-            pose = self._advance(lane, s, front + rng.uniform(*QUEUE_GAP_M) + extent[0], rng)
+            gap = rng.uniform(*QUEUE_GAP_M)
+            pose = self._advance(lane, s, front + gap + extent[0], rng)
             if pose is None:
                 break
-            actors.append((pose.xy + _right(pose.yaw) * rng.normal(0.0, 0.2), pose.yaw, extent))
+            speed = max(ego_speed + rng.uniform(-gap / SAFE_TTC_S, 0.8), 0.0)
+            actors.append((pose.xy + _right(pose.yaw) * rng.normal(0.0, 0.2), pose.yaw, extent, speed))
+            ego_speed = speed
             front, s, lane = extent[0], pose.s, pose.lane
         return actors or None
 
     def _passing(self, ego: Pose, ego_extent, rng):
-        """One or two vehicles centred on other lanes close to the ego (oncoming, alongside or crossing)
-        with at least PASSING_CLEARANCE_M between their boxes and the ego's; None if the ego has no
-        such neighbour here."""
+        """(one or two vehicles centred on other lanes close to the ego (oncoming, alongside or crossing)
+        with at least PASSING_CLEARANCE_M between their boxes and the ego's, the ego's speed); the ego
+        waits or creeps (under WAITING_MAX_SPEED_MS) when a vehicle crosses; None if the ego has no such
+        neighbour here."""
         graph = self.graph
         offsets = graph.points - ego.xy
         distance = np.linalg.norm(offsets, axis=1)
@@ -174,6 +268,7 @@ class SceneSampler:
         own_lane = (graph.point_lane == ego.lane) | ((heading > np.cos(np.deg2rad(30.0))) & (lateral < 2.0))
         near = (distance > PASSING_DISTANCE_M[0]) & (distance < PASSING_DISTANCE_M[1]) & ~own_lane
         actors: list = []
+        crossing = False
         for point in rng.permutation(np.flatnonzero(near))[:60]:
             extent = np.array([rng.uniform(*EGO_HALF_LENGTH_M), rng.uniform(*HALF_WIDTH_M)])
             yaw = float(graph.point_yaw[point] + np.deg2rad(rng.normal(0.0, 2.0)))
@@ -184,10 +279,14 @@ class SceneSampler:
                 continue
             if any(np.linalg.norm(xy - a[0]) < VEHICLE_SPACING_M for a in actors):
                 continue
-            actors.append((xy, yaw, extent))
+            actors.append((xy, yaw, extent, _traffic_speed(rng)))
+            crossing |= not parallel
             if len(actors) == 2 or rng.random() < 0.6:
                 break
-        return actors or None
+        if not actors:
+            return None
+        waiting = crossing or rng.random() < 0.3
+        return actors, rng.uniform(0.0, WAITING_MAX_SPEED_MS) if waiting else rng.uniform(1.0, 10.0)
 
     def _advance(self, lane: int, s: float, distance: float, rng) -> Pose | None:
         """The pose `distance` metres along the lane graph from (lane, s), choosing random successors
@@ -228,11 +327,16 @@ class SceneSampler:
         xy = candidates[int(np.argmax(clear))]
         return Pose(xy, ego.yaw + np.deg2rad(rng.normal(0.0, 20.0)), ego.lane, ego.s)
 
-    def _distant_traffic(self, ego: Pose, actors: list, count: int, rng) -> list:
-        """Up to `count` vehicles on lanes in view but at least TRAFFIC_MIN_DISTANCE_M from the ego."""
+    def _distant_traffic(self, ego: Pose, ego_speed: float, actors: list, count: int, rng) -> list:
+        """Up to `count` vehicles on lanes in view, at least TRAFFIC_MIN_DISTANCE_M from the ego and off
+        the stretch of its lane it covers in CLEAR_PATH_S (a fast ego would soon reach them)."""
         graph = self.graph
         offsets = np.linalg.norm(graph.points - ego.xy, axis=1)
-        candidates = np.flatnonzero((offsets > TRAFFIC_MIN_DISTANCE_M) & (offsets < self.view_radius_m))
+        ahead = (graph.points - ego.xy) @ _forward(ego.yaw)
+        sideways = np.abs((graph.points - ego.xy) @ _right(ego.yaw))
+        in_path = (ahead > 0) & (ahead < ego_speed * CLEAR_PATH_S + 8.0) & (sideways < PATH_HALF_WIDTH_M)
+        near = (offsets > TRAFFIC_MIN_DISTANCE_M) & (offsets < self.view_radius_m)
+        candidates = np.flatnonzero(near & ~in_path)
         placed = [a[0] for a in actors]
         added = []
         for point in rng.permutation(candidates)[: count * 6]:
@@ -240,7 +344,7 @@ class SceneSampler:
             if any(np.linalg.norm(xy - p) < VEHICLE_SPACING_M for p in placed):
                 continue
             extent = np.array([rng.uniform(*EGO_HALF_LENGTH_M), rng.uniform(*HALF_WIDTH_M)])
-            added.append((xy.copy(), float(graph.point_yaw[point]), extent))
+            added.append((xy.copy(), float(graph.point_yaw[point]), extent, _traffic_speed(rng)))
             placed.append(xy)
             if len(added) == count:
                 break
@@ -268,9 +372,27 @@ def _right(yaw: float) -> np.ndarray:
     return np.array([-np.sin(yaw), np.cos(yaw)])
 
 
-def _side(ego: Pose, ego_extent, extent, gap: float, rng):
-    """A crossing vehicle at the ego's side (T-bone or being T-boned) or alongside it (sideswipe)."""
-    kind = rng.choice(["hit_side", "hits_side", "swipe"], p=[0.4, 0.35, 0.25])
+def _cruise_speed(rng) -> float:
+    """The ego's speed (m/s) where nothing is close: stopped, town speeds or (a quarter) up to 32 m/s."""
+    draw = rng.random()
+    if draw < 0.15:
+        return 0.0
+    return rng.uniform(1.0, 10.0) if draw < 0.75 else rng.uniform(10.0, 32.0)
+
+
+def _traffic_speed(rng) -> float:
+    """Another vehicle's speed (m/s) in ordinary traffic: a fifth stand still, the others 2-10 m/s."""
+    return 0.0 if rng.random() < 0.2 else rng.uniform(2.0, 10.0)
+
+
+def _side_kind(rng) -> str:
+    """How a side collision happens: the other's front into the ego's flank, the ego's front into the
+    other's flank, or a sideswipe alongside."""
+    return str(rng.choice(["hit_side", "hits_side", "swipe"], p=[0.4, 0.35, 0.25]))
+
+
+def _side(ego: Pose, ego_extent, extent, gap: float, kind: str, speed: float, rng):
+    """A vehicle at `speed` crossing at the ego's side (T-bone or being T-boned) or alongside it (swipe)."""
     side = rng.choice([-1.0, 1.0])
     if kind == "hit_side":  # the other's front into the ego's flank
         yaw = ego.yaw - side * np.deg2rad(90.0 + rng.normal(0.0, 15.0))
@@ -284,12 +406,12 @@ def _side(ego: Pose, ego_extent, extent, gap: float, rng):
         yaw = ego.yaw + np.deg2rad(rng.normal(0.0, 8.0))
         offset = _right(ego.yaw) * side * (ego_extent[1] + extent[1] + gap)
         offset += _forward(ego.yaw) * rng.uniform(-1.0, 1.0) * (ego_extent[0] + extent[0]) * 0.7
-    return (ego.xy + offset, float(yaw), extent)
+    return (ego.xy + offset, float(yaw), extent, float(speed))
 
 
-def _head_on(ego: Pose, ego_extent, extent, gap: float, rng):
-    """An oncoming vehicle nose to nose with the ego, slightly offset sideways."""
+def _head_on(ego: Pose, ego_extent, extent, gap: float, speed: float, rng):
+    """An oncoming vehicle at `speed` nose to nose with the ego, slightly offset sideways."""
     yaw = ego.yaw + np.pi + np.deg2rad(rng.normal(0.0, 12.0))
     offset = _forward(ego.yaw) * (ego_extent[0] + extent[0] + gap)
     offset += _right(ego.yaw) * rng.uniform(-0.8, 0.8) * ego_extent[1]
-    return (ego.xy + offset, float(yaw), extent)
+    return (ego.xy + offset, float(yaw), extent, float(speed))

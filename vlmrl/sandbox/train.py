@@ -35,16 +35,16 @@ from vlmrl.vlm.sandbox.model import (
 SITUATION_WEIGHTS: dict[Situation, float] = {
     Situation.CLEAR: 1.5,
     Situation.TRAFFIC: 1.5,
-    Situation.FOLLOWING: 1.0,
-    Situation.QUEUED: 1.0,
-    Situation.IMMINENT_REAR: 1.0,
-    Situation.IMMINENT_SIDE: 1.0,
-    Situation.IMMINENT_HEAD_ON: 1.0,
+    Situation.FOLLOWING: 1.5,
+    Situation.QUEUED: 1.2,
+    Situation.IMMINENT_REAR: 1.6,
+    Situation.IMMINENT_SIDE: 1.3,
+    Situation.IMMINENT_HEAD_ON: 1.3,
     Situation.COLLISION_REAR: 1.2,
     Situation.COLLISION_SIDE: 1.2,
     Situation.COLLISION_HEAD_ON: 1.2,
     Situation.OFF_ROAD: 1.0,
-    Situation.PASSING: 1.5,
+    Situation.PASSING: 2.0,
 }
 JUNCTION_SHARE = 0.35
 MAX_LOGIT_SCALE = 100.0

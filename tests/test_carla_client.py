@@ -232,3 +232,48 @@ def test_check_world_with_a_launchable_root_needs_no_running_server(tmp_path, cl
     broken = CarlaConfig.model_validate({"port": closed_port, "carla_root": str(tmp_path / "nowhere")})
     with pytest.raises(UserError, match="is not a folder"):
         check_world("carla", broken)
+
+
+# ------------------------------------------------------------------------- reconnect policy
+
+
+class Lost(Exception):
+    pass
+
+
+def test_with_reconnects_retries_the_operation_after_a_successful_reconnect():
+    from vlmrl.carla.world import with_reconnects
+
+    calls, reconnects = [], []
+
+    def operation():
+        calls.append(1)
+        if len(calls) < 3:
+            raise RuntimeError(f"time-out {len(calls)}")
+        return "snapshot"
+
+    result = with_reconnects(operation, lambda cause, n: reconnects.append((str(cause), n)), 3, Lost)
+    assert result == "snapshot" and len(calls) == 3
+    assert reconnects == [("time-out 1", 1), ("time-out 2", 2)]
+
+
+def test_with_reconnects_gives_up_after_the_bounded_attempts_with_the_last_cause():
+    from vlmrl.carla.world import with_reconnects
+
+    attempts = []
+
+    def reconnect(cause, n):
+        attempts.append(n)
+        raise RuntimeError(f"server still down ({n})")
+
+    def lost(cause, n):
+        return Lost(f"{cause}; {n} attempts")
+
+    with pytest.raises(Lost, match=r"server still down \(3\); 3 attempts"):
+        with_reconnects(lambda: (_ for _ in ()).throw(RuntimeError("tick timed out")), reconnect, 3, lost)
+    assert attempts == [1, 2, 3]
+    with pytest.raises(Lost, match="tick timed out; 0 attempts"):
+        with_reconnects(lambda: (_ for _ in ()).throw(RuntimeError("tick timed out")), reconnect, 0, lost)
+    with pytest.raises(ValueError):  # not a server failure: no reconnect
+        with_reconnects(lambda: int("x"), reconnect, 3, lost)
+    assert attempts == [1, 2, 3]

@@ -71,6 +71,31 @@ SIGNAL_UNKNOWN = 4  # carla.TrafficLightState.Unknown, for graph signals no ligh
 T = TypeVar("T")
 
 
+def with_reconnects(
+    operation: Callable[[], T],
+    reconnect: Callable[[BaseException, int], None],
+    attempts: int,
+    lost: Callable[[BaseException, int], BaseException],
+) -> T:
+    """operation(); after a RuntimeError, reconnect(cause, attempt) and run it again, with at most `attempts`
+    reconnect attempts in all (a failed reconnect counts too); then raise lost(last cause, attempts)."""
+    used = 0
+    while True:
+        try:
+            return operation()
+        except RuntimeError as exc:
+            cause: BaseException = exc
+        while True:
+            used += 1
+            if used > attempts:
+                raise lost(cause, attempts) from cause
+            try:
+                reconnect(cause, used)
+                break
+            except RuntimeError as exc:
+                cause = exc
+
+
 class SpawnError(Exception):
     """The ego could not be placed: something vlmrl did not spawn occupies the place."""
 
@@ -235,6 +260,7 @@ class CarlaWorld:
         self.client.set_timeout(max(self.config.timeout_s, LOAD_TIMEOUT_S))
         try:
             world = self._load_world()
+            cmap = world.get_map()  # the whole OpenDRIVE in one answer: seconds for large towns
         finally:
             self.client.set_timeout(self.config.timeout_s)
         settings = world.get_settings()
@@ -249,7 +275,6 @@ class CarlaWorld:
         tm.set_global_distance_to_leading_vehicle(self.config.distance_to_leading_m)
         if self.frame_source == "camera":
             world.set_weather(carla.WeatherParameters(**WEATHER))
-        cmap = world.get_map()
         name = self.config.town or (self.source.name if self.source is not None else None)
         digest = hashlib.sha256(cmap.to_opendrive().encode("utf-8")).hexdigest()
         if getattr(self, "_map_digest", digest) != digest:
@@ -311,35 +336,29 @@ class CarlaWorld:
     # ------------------------------------------------------------------------- failure handling
 
     def _guard(self, operation: Callable[..., T], *args: Any) -> T:
-        """Run a server operation; on RuntimeError (carla's timeouts and lost connections) reconnect and
-        retry, at most carla.reconnect_attempts times in all, then raise WorldConnectionLost."""
-        failures = 0
-        while True:
-            try:
-                return operation(*args)
-            except RuntimeError as exc:
-                failures += 1
-                if failures > self.config.reconnect_attempts:
-                    raise self._lost(exc, failures - 1) from exc
-                self._reconnect(exc, failures)
+        """Run a server operation, reconnecting after carla's RuntimeErrors (timeouts, lost connections)."""
+        return with_reconnects(
+            lambda: operation(*args), self._reconnect, self.config.reconnect_attempts, self._lost
+        )
 
-    def _lost(self, cause: BaseException, reconnects: int) -> WorldConnectionLost:
+    def _lost(self, cause: BaseException, attempts: int) -> WorldConnectionLost:
         return WorldConnectionLost(
-            f"lost the CARLA server at {self.host}:{self.port} ({cause}) after {reconnects} reconnect(s): "
+            f"lost the CARLA server at {self.host}:{self.port} ({cause}); {attempts} reconnect attempt(s) failed: "
             f"restart it, then `vlmrl train --resume RUN_DIR` continues from the last checkpoint"
         )
 
     def _reconnect(self, cause: BaseException, attempt: int) -> None:
-        """Wait, restart our own server if it died, reconnect, reload the town, respawn traffic and the ego."""
+        """Wait, restart our own server if it died (or stays silent), reconnect, reload the town, respawn
+        traffic and the ego at its last pose; RuntimeError when this attempt fails."""
         time.sleep(min(RECONNECT_BACKOFF_S * 2 ** (attempt - 1), 30.0))
         try:
-            if self.server is not None and not self.server.alive():
+            if self.server is not None and (not self.server.alive() or attempt > 1):
                 self.server.stop()
                 self.server.start(self.host)
                 self.server.wait_until_ready(self.host, self.config.startup_timeout_s)
             self.client, self.server_version = connect(self.host, self.port, self.config.timeout_s)
         except UserError as exc:
-            raise RuntimeError(str(exc)) from exc  # counted as one more failed attempt by _guard
+            raise RuntimeError(str(exc)) from exc  # one more failed attempt
         try:
             self.actors.destroy(self.client)  # the same server still has them
         except RuntimeError:

@@ -167,12 +167,14 @@ def run_eval(args: argparse.Namespace) -> int:
     """Measure how well goal pairs separate danger from safe frames (ROC AUC)."""
     from vlmrl.core.errors import UserError
     from vlmrl.maps import load_map
+    from vlmrl.sandbox.calibrate import check_goals
     from vlmrl.sandbox.evaluate import DEFAULT_GOALS, evaluate, load_goals
     from vlmrl.vlm import load_encoder
 
     if args.rollouts < 0:
         raise UserError(f"--rollouts must be 0 or more (got {args.rollouts})")
     goals = load_goals(args.goals or DEFAULT_GOALS)
+    check_goals(goals)
     encoder = load_encoder(args.model, device=args.device)
     graph = load_map(args.map or _held_out_town(args.model))
     result = evaluate(

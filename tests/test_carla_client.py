@@ -154,16 +154,14 @@ def test_stop_ends_exactly_the_started_process_tree_and_no_other_carla(tmp_path,
     root = make_root(tmp_path)
     other_root = make_root(tmp_path / "other")  # another user's "CARLA" with the same process names
     other = subprocess.Popen([str(find_launcher(other_root))], start_new_session=True)
-    server = CarlaServer(root, closed_port, log_path=tmp_path / "carla.log")
+    server = CarlaServer(
+        root, closed_port, log_path=tmp_path / "carla.log", extra_args=("-graphicsadapter=1",)
+    )
     try:
         server.start()
         args = wait_for(root / "args.txt").split()
-        assert args == [
-            "-RenderOffScreen",
-            "-quality-level=Low",
-            f"-carla-rpc-port={closed_port}",
-            "-nosound",
-        ]
+        expected = ["-RenderOffScreen", "-quality-level=Low", f"-carla-rpc-port={closed_port}", "-nosound"]
+        assert args == [*expected, "-graphicsadapter=1"]
         child = int(wait_for(root / "child.pid"))
         other_child = int(wait_for(other_root / "child.pid"))
         launcher_pid = server.pid

@@ -121,6 +121,9 @@ class CarlaConfig(Section):
         "auto", description="auto: start a server on a local host when none answers and a CARLA root is known"
     )
     startup_timeout_s: float = Field(180.0, gt=0, description="how long a started server may take to answer")
+    server_args: list[str] = Field(
+        default_factory=list, description="extra arguments for a started server, e.g. -graphicsadapter=1"
+    )
     frame_source: Literal["bev", "camera"] = Field(
         "bev", description="the VLM's frame: our BEV rendering, or a top-down RGB camera like the reference's"
     )

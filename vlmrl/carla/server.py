@@ -60,10 +60,19 @@ def is_local(host: str) -> bool:
 class CarlaServer:
     """One CARLA server process started by vlmrl on `port` (its streaming port is port + 1)."""
 
-    def __init__(self, root: Path, port: int, *, log_path: Path | None = None, quality: str = "Low") -> None:
+    def __init__(
+        self,
+        root: Path,
+        port: int,
+        *,
+        log_path: Path | None = None,
+        quality: str = "Low",
+        extra_args: tuple[str, ...] = (),
+    ) -> None:
         self.launcher = find_launcher(root)
         self.port = port
         self.quality = quality
+        self.extra_args = tuple(extra_args)
         self.log_path = log_path or Path(tempfile.gettempdir()) / f"vlmrl-carla-{port}.log"
         self.process: subprocess.Popen | None = None
 
@@ -77,6 +86,7 @@ class CarlaServer:
             f"-quality-level={self.quality}",
             f"-carla-rpc-port={self.port}",
             "-nosound",
+            *self.extra_args,
         ]
 
     @property

@@ -247,7 +247,7 @@ class CarlaWorld:
             and is_local(self.host)
             and not port_open(self.host, self.port)
         ):
-            self.server = CarlaServer(root, self.port)
+            self.server = CarlaServer(root, self.port, extra_args=tuple(self.config.server_args))
             self.server.start(self.host)
             self.server.wait_until_ready(self.host, self.config.startup_timeout_s)
         self.client, self.server_version = connect(self.host, self.port, self.config.timeout_s)

@@ -144,3 +144,40 @@ def test_scenes_render_and_are_reproducible(sampler):
     again = sampler.render(sampler.sample(Situation.COLLISION_SIDE, Place.JUNCTION, np.random.default_rng(3)))
     assert first.shape == (224, 224, 3) and first.dtype == np.uint8
     np.testing.assert_array_equal(first, again)
+
+
+def test_trails_show_speed_behind_moving_vehicles_in_scenes_and_env_frames(sampler):
+    """A moving vehicle trails a band of its pale colour behind it, speed x TRAIL_SECONDS long (ego too);
+    a stopped one has none; the env's VLM frame draws them from the snapshot's speeds."""
+    from vlmrl.core.geometry import box_corners
+    from vlmrl.envs.autopilot import Autopilot
+    from vlmrl.envs.driving_env import DrivingEnv
+    from vlmrl.render.frame import EGO_TRAIL, FRAME_SPEC, TRAIL_SECONDS, VEHICLE_TRAIL, FrameRenderer
+    from vlmrl.sim.world import SimWorld
+
+    graph = sampler.graph
+    lane = int(np.argmax(graph.lane_length_m))
+    xy, yaw = graph.lane_point(lane, 0.5 * graph.lane_length_m[lane])
+    other_xy = xy + 10.0 * np.array([np.cos(yaw), np.sin(yaw)])
+    renderer = FrameRenderer(graph)
+    ego, other = box_corners(xy, yaw, [2.4, 1.0])[0], box_corners(other_xy, yaw, [2.4, 1.0])
+
+    def trail_length_m(frame, colour):  # rows of the trail colour on the frame's centre column
+        rows = np.flatnonzero(
+            (frame[:, FRAME_SPEC.size_px // 2 - 1 : FRAME_SPEC.size_px // 2 + 1] == colour).all(-1).any(1)
+        )
+        return len(rows) / FRAME_SPEC.pixels_per_m
+
+    still = renderer.render(xy, yaw, ego, other)
+    moving = renderer.render(xy, yaw, ego, other, 5.0, np.array([8.0]))
+    assert trail_length_m(still, VEHICLE_TRAIL) == trail_length_m(still, EGO_TRAIL) == 0.0
+    assert trail_length_m(moving, EGO_TRAIL) == pytest.approx(5.0 * TRAIL_SECONDS, abs=0.3)
+    assert trail_length_m(moving, VEHICLE_TRAIL) == pytest.approx(8.0 * TRAIL_SECONDS, abs=0.3)
+    env = DrivingEnv(SimWorld(graph, seed=0), traffic="empty", seed=0)
+    env.reset(seed=0)
+    pilot = Autopilot()
+    for _ in range(45):
+        env.step(pilot(env))
+    speed = float(env.snapshot.ego_speed_ms)
+    assert speed > 3.0
+    assert trail_length_m(env.vlm_frame(), EGO_TRAIL) == pytest.approx(speed * TRAIL_SECONDS, abs=0.4)

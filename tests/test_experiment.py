@@ -1,7 +1,7 @@
 """`vlmrl experiment` end to end with the hidden `_smoke` suite (tiny Chen-SAC runs, one short test route):
 --dry-run prints the grid and writes nothing; a 2-run suite that is interrupted mid-training resumes that
 run from its checkpoint, finishes both with eval.json, then skips everything; a run without eval.json is
-only evaluated; a wall-clock budget is the trainer's own, a resumed run getting the minutes it has left;
+only evaluated; a wall-clock budget is the trainer's own, counted across resumes from the clock its checkpoint saves;
 bad input is one line, exit 2, nothing written; the same grid runs as Ray tasks (slow)."""
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ import time
 from pathlib import Path
 
 import pytest
-import yaml
 
 from vlmrl.cli import main
 from vlmrl.experiment import SUITES, build_plan, make_budget, public_suites, run_suite
@@ -84,7 +83,6 @@ def test_dry_run_prints_the_grid_and_writes_nothing(tmp_path, capsys):
         (["main", "--jobs", "0"], "--jobs must be at least 1"),
         (["main", "--set", "seed=3"], "use --seeds"),
         (["main", "--budget-minutes", "5", "--set", "train.budget_minutes=9"], "use --budget-minutes M"),
-        (["main", "--set", "train.budget_cpu_minutes=9"], "start over with every resumed attempt"),
         (["main", "--set", "no_such.key=1"], "unknown key"),
         (["towns", "--set", "env.map=/no/such/Town02.xodr"], "/no/such/Town02.xodr not found"),
         (["clip-size"], "ViT-bigG-14/laion2b_s39b_b160k (vlm_rl_clip_bigg)"),
@@ -173,7 +171,7 @@ def test_interrupted_suite_resumes_its_run_then_skips_finished_runs(tmp_path, ca
     assert (out / second / "eval" / "eval.json").is_file()
 
 
-def test_wall_clock_budget_is_the_trainers_and_a_resume_gets_the_minutes_left(tmp_path, capsys):
+def test_wall_clock_budget_is_the_trainers_and_counts_across_resumes(tmp_path, capsys):
     out = tmp_path / "minutes"
     budget_s = 12.0
     argv = ["experiment", "_smoke", "--seeds", "1", "--budget-minutes", str(budget_s / 60), "--out", str(out)]
@@ -183,7 +181,9 @@ def test_wall_clock_budget_is_the_trainers_and_a_resume_gets_the_minutes_left(tm
     record = json.loads((out / "logs" / f"{run}.json").read_text())
     assert "train.budget_minutes=0.2" in record["attempts"][0]["argv"]
     assert "vlmrl train: stopped at its time budget" in (out / "logs" / f"{run}.train.log").read_text()
-    assert budget_s <= record["train_s"] < budget_s + 20
+    trainer = out / run / "last" / "trainer.json"
+    clock = json.loads(trainer.read_text())["clock"]
+    assert budget_s / 60 <= clock["minutes"] < (budget_s + 5) / 60
     steps = saved_steps(out / run)
     assert 0 < steps < 1_000_000
     assert (out / run / "eval" / "eval.json").is_file()
@@ -192,16 +192,20 @@ def test_wall_clock_budget_is_the_trainers_and_a_resume_gets_the_minutes_left(tm
         "value": budget_s / 60,
     }
 
-    # Time left (as after a stop): the resumed attempt is granted just that, through the run's config.yaml.
-    record["train_s"] = budget_s - 3.0
-    (out / "logs" / f"{run}.json").write_text(json.dumps(record))
+    # Time left (as after a stop): the resumed attempt trains just that, from the clock in trainer.json;
+    # the run's config.yaml is not rewritten.
+    document = json.loads(trainer.read_text())
+    document["clock"]["minutes"] = (budget_s - 3.0) / 60
+    trainer.write_text(json.dumps(document))
+    config_before = (out / run / "config.yaml").read_bytes()
     shutil.rmtree(out / run / "eval")
     assert main(argv) == 0
     assert attempts(out, run) == ["train:budget", "eval:finished", "resume:budget", "eval:finished"]
     resumed = json.loads((out / "logs" / f"{run}.json").read_text())["attempts"][2]
     assert "--resume" in resumed["argv"] and "--set" not in resumed["argv"]
-    config = yaml.safe_load((out / run / "config.yaml").read_text())
-    assert config["train"]["budget_minutes"] == pytest.approx(3.0 / 60, rel=1e-3)
+    assert (out / run / "config.yaml").read_bytes() == config_before
+    clock = json.loads(trainer.read_text())["clock"]
+    assert budget_s / 60 <= clock["minutes"] < (budget_s + 5) / 60
     assert saved_steps(out / run) > steps
     capsys.readouterr()
 

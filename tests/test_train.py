@@ -188,12 +188,12 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
         time.sleep(0.2)
     process.send_signal(signal.SIGINT)
     _, err = process.communicate(timeout=60)
-    assert process.returncode == 0, err
+    assert process.returncode == 130, err  # as a shell reports a process stopped by SIGINT
     assert "interrupted at step" in err and "--resume" in err
     steps = saved_timesteps(run_dir / "last" / "model.zip")
     assert 100 <= steps < 100000
     buffer = json.loads((run_dir / "last" / "replay_buffer" / "buffer.json").read_text())
-    assert buffer["rows_added"] in (steps - 1, steps)
+    assert buffer["rows_added"] == steps  # the step the stop cut short is stored too
 
 
 @pytest.mark.parametrize(("config", "sets"), [("vlm_rl", SMALL_SAC[:1]), ("vlm_rl_ppo", [])])

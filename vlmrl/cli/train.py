@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
 from pathlib import Path
 
@@ -48,14 +49,10 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
-    from vlmrl.rl.training import (
-        Trainer,
-        check_run_dir,
-        default_run_dir,
-        load_run_config,
-        resolve_config,
-    )
+    from vlmrl.rl.checkpoints import check_resume
+    from vlmrl.rl.training import Trainer, check_run_dir, default_run_dir, resolve_config
 
+    resume = None
     if args.resume:
         if args.run_dir is None:
             raise UserError("--resume needs --run-dir: the folder of the run to continue")
@@ -74,29 +71,36 @@ def run(args: argparse.Namespace) -> int:
             raise UserError(
                 f"--resume continues the saved config; drop {', '.join(extra)} (only --steps may change)"
             )
-        check_run_dir(args.run_dir, resume=True)
-        config = load_run_config(args.run_dir, args.steps)
+        resume = check_resume(args.run_dir, args.steps)
+        config = resume.config
         run_dir = args.run_dir
     else:
         config = resolve_config(
             args.config or DEFAULT_CONFIG, args.sets, args.profile, args.steps, args.seed, args.n_envs
         )
         run_dir = args.run_dir or default_run_dir(config)
-        check_run_dir(run_dir, resume=False)
+        check_run_dir(run_dir)
     validate = None
     if config.train.validate_every:
         from vlmrl.eval.validation import validator
 
         validate = validator(config)
-    trainer = Trainer(
-        config, run_dir, resume=args.resume, show_progress=not args.no_progress, validator=validate
-    )
+    trainer = Trainer(config, run_dir, resume=resume, show_progress=not args.no_progress, validator=validate)
+    where = f"resuming at step {resume.steps}" if resume is not None else "from the start"
     print(
         f"vlmrl train: {config.name} ({config.algo.name.upper()}, reward {config.reward.method}, "
-        f"profile {config.profile.name}) -> {run_dir}",
+        f"profile {config.profile.name}) {where} -> {run_dir}",
         file=sys.stderr,
     )
-    summary = trainer.run()
+    try:
+        summary = trainer.run()
+    except KeyboardInterrupt:  # a second stop signal: no new checkpoint
+        print(
+            f"vlmrl train: stopped at once; its last checkpoint (if any) is kept: "
+            f"continue with: vlmrl train --run-dir {run_dir} --resume",
+            file=sys.stderr,
+        )
+        return 128 + (trainer.stop_signal or signal.SIGINT)
     if not all(math.isnan(v) for v in summary.metrics.values()):
         metrics = " ".join(f"{k}={v:.3g}" for k, v in summary.metrics.items())
         episodes = f"last {config.train.metrics_window} episodes: {metrics}"
@@ -111,10 +115,12 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     if summary.interrupted:
+        name = signal.Signals(summary.stop_signal or signal.SIGINT).name
         print(
-            f"vlmrl train: checkpoint saved; continue with: vlmrl train --run-dir {run_dir} --resume",
+            f"vlmrl train: {name}: checkpoint saved; continue with: vlmrl train --run-dir {run_dir} --resume",
             file=sys.stderr,
         )
+        return 128 + (summary.stop_signal or signal.SIGINT)
     return 0
 
 

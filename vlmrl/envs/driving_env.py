@@ -257,6 +257,9 @@ class DrivingEnv(gym.Env):
         steer_pedal = parse_action(action)
         if self._snapshot is None:
             raise RuntimeError("call reset() before step()")
+        if int(self.state.termination) != Termination.NONE:  # stepping on would simulate a finished episode
+            ended = Termination(int(self.state.termination)).name.lower()
+            raise gym.error.ResetNeeded(f"the episode has ended ({ended}): call reset() before step()")
         distance_step, collision = self._advance(steer_pedal)
         speed_kmh = 3.6 * float(self.snapshot.ego_speed_ms)
         self._stalled_steps = self._stalled_steps + 1 if speed_kmh < self.stall_speed_kmh else 0

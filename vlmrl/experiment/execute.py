@@ -2,14 +2,13 @@
 of its best (else last) checkpoint. Every decision is read from the run's files, so it is safe to repeat;
 it is also the body of a Ray task.
 
-A minutes budget is the trainer's own `train.budget_minutes`, granted what the run has left: the budget
-less `RunRecord.train_s`, the wall time of its earlier attempts. A fresh start gets it with `--set`; as
-`vlmrl train --resume` takes no `--set`, a resumed attempt gets it written into the run's config.yaml.
+A minutes budget is the trainer's own `train.budget_minutes`, given to a fresh start with `--set`: the
+trainer saves its training minutes with every checkpoint and counts on from them when resumed, so a
+resumed attempt is just `vlmrl train --resume` and the run's config.yaml is never rewritten.
 """
 
 from __future__ import annotations
 
-import os
 import shutil
 import socket
 import sys
@@ -17,8 +16,6 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from vlmrl.config import dump_config, load_config
-from vlmrl.core.errors import UserError
 from vlmrl.experiment.plan import LOGS_DIR, Budget, RunSpec
 from vlmrl.experiment.runfiles import RunPaths, RunRecord, RunStatus, run_status
 from vlmrl.experiment.supervise import Attempt, StopFlag, supervise
@@ -64,57 +61,29 @@ def _train(
     paths: RunPaths, run: RunSpec, budget: Budget, status: RunStatus, stop: StopFlag, echo: Echo
 ) -> Attempt:
     """One training attempt: afresh when the run is pending, else `--resume`; recorded in its record."""
-    record = RunRecord.load(paths.record)
     fresh = status.state == "pending"
     if fresh:
         if paths.run_dir.exists():  # a start that never saved a checkpoint: begin again
             assert paths.run_dir.parent == paths.out
             shutil.rmtree(paths.run_dir)
-        record.train_s = 0.0
         argv = ["train", "--config", run.config, "--seed", str(run.seed), "--run-dir", str(paths.run_dir)]
         for item in run.overrides:
             argv += ["--set", item]
+        if budget.kind == "minutes":
+            argv += ["--set", f"train.budget_minutes={budget.value:g}"]
     else:
         argv = ["train", "--run-dir", str(paths.run_dir), "--resume"]
     if budget.steps is not None:
         argv += ["--steps", str(budget.steps)]
-    left = ""
-    if budget.seconds is not None:  # positive: run_status calls a run with no time left trained
-        left_min = (budget.seconds - record.train_s) / 60.0
-        if fresh:
-            argv += ["--set", f"train.budget_minutes={left_min:.6g}"]
-        else:
-            _grant_minutes(paths.config, left_min)
-        left = f", {left_min:.1f} min left"
     argv.append("--no-progress")
     where = "from the start" if fresh else f"resuming at step {status.steps}"
-    echo(f"{run.name}: training {where} ({budget.column()}{left})")
-    spent_s = record.train_s
-
-    def tick(elapsed_s: float) -> None:
-        record.train_s = spent_s + elapsed_s
-        record.save(paths.record)
-
-    attempt = supervise(
-        "train" if fresh else "resume", argv, paths.log("train"), paths.pid, stop, on_tick=tick
-    )
-    record.train_s = spent_s + attempt.wall_s
+    spent = f", {status.minutes:.1f} min trained" if status.minutes is not None and not fresh else ""
+    echo(f"{run.name}: training {where} ({budget.column()}{spent})")
+    attempt = supervise("train" if fresh else "resume", argv, paths.log("train"), paths.pid, stop)
+    record = RunRecord.load(paths.record)
     _add_attempt(record, attempt, argv)
     record.save(paths.record)
     return attempt
-
-
-def _grant_minutes(config: Path, minutes: float) -> None:
-    """Set `train.budget_minutes` in a run's saved config (what `vlmrl train --resume` reads) to `minutes`,
-    through the loader and dumper the trainer uses, atomically. An unreadable config is left as it is:
-    the resumed attempt fails on it, and its record says why."""
-    try:
-        text = dump_config(load_config(str(config), [f"train.budget_minutes={minutes:.6g}"]))
-    except UserError:
-        return
-    staging = config.with_name(f".{config.name}.{os.getpid()}.tmp")
-    staging.write_text(text)
-    os.replace(staging, config)
 
 
 def _evaluate(paths: RunPaths, run: RunSpec, stop: StopFlag) -> Attempt:

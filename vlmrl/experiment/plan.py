@@ -28,10 +28,7 @@ DEFAULT_SEEDS = 3  # "three different random seeds"
 REPO_ROOT = Path(__file__).resolve().parents[2]
 RESERVED_KEYS = {
     "seed": "the grid sets each run's seed: use --seeds N",
-    # The trainer's budgets count from each attempt's start; only the suite knows a run's earlier attempts.
-    "train.budget_minutes": "the suite grants each attempt the minutes its run has left: use --budget-minutes M",
-    "train.budget_cpu_minutes": "a CPU budget would start over with every resumed attempt: "
-    "use --budget-minutes M or --steps N",
+    "train.budget_minutes": "the suite sets each run's wall-clock budget: use --budget-minutes M",
 }
 
 

@@ -3,7 +3,8 @@
 A run's state is read from its folder and its record, never from suite.json:
   pending      no `last/model.zip` (a folder left without one is cleared before training afresh)
   interrupted  a checkpoint short of the budget: `vlmrl train --resume`
-  trained      a checkpoint at the budget (its steps, or the minutes its attempts took), no eval/eval.json
+  trained      a checkpoint at the budget (its steps, or the training minutes its trainer.json records
+               against the config's time budget, which the trainer counts across resumes), no eval.json
   done         eval/eval.json: skipped
 """
 
@@ -18,11 +19,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from vlmrl.config import load_config
+from vlmrl.core.errors import UserError
 from vlmrl.experiment.plan import LOGS_DIR, Budget, RunSpec
+from vlmrl.rl.checkpoints import CONFIG_FILE, last_model, limit_reached, saved_minutes
 
-CONFIG_FILE = "config.yaml"  # the resolved config `vlmrl train` saves in the run folder
 EVAL_SUMMARY_KEYS = ("episodes", "SR", "RC", "CR", "CS", "AS", "TD", "DS")
 
 
@@ -53,11 +54,6 @@ class RunPaths:
         """The test result; its presence means the run is done."""
         return self.eval_dir / "eval.json"
 
-    @property
-    def last_model(self) -> Path:
-        """The checkpoint a resumed attempt continues from."""
-        return self.run_dir / "last" / "model.zip"
-
     def log(self, kind: str) -> Path:
         """logs/<run>.<kind>.log: the output of its `train` or `eval` subprocesses, appended."""
         return self.out / LOGS_DIR / f"{self.name}.{kind}.log"
@@ -77,9 +73,6 @@ class RunPaths:
 class RunRecord:
     """logs/<run>.json: the attempts on one run (written only by whoever executes the run)."""
 
-    # Wall seconds of the training attempts since the run last started afresh, start-up and validation
-    # included (saved every HEARTBEAT_S while one runs): what a minutes budget has spent.
-    train_s: float = 0.0
     attempts: list[dict[str, Any]] = field(default_factory=list)
     error: str | None = None  # why the last attempt failed (None once one succeeds)
 
@@ -88,13 +81,13 @@ class RunRecord:
         """The record at `path`; an empty one when it is missing or unreadable."""
         try:
             data = json.loads(path.read_text())
-            return cls(float(data["train_s"]), list(data["attempts"]), data.get("error"))
+            return cls(list(data["attempts"]), data.get("error"))
         except (OSError, ValueError, KeyError, TypeError):
             return cls()
 
     def save(self, path: Path) -> None:
         """Replace the record at `path` atomically."""
-        write_json(path, {"train_s": self.train_s, "attempts": self.attempts, "error": self.error})
+        write_json(path, {"attempts": self.attempts, "error": self.error})
 
 
 def write_json(path: Path, data: Any) -> None:
@@ -114,11 +107,16 @@ def saved_steps(model_zip: Path) -> int | None:
         return None
 
 
-def _total_steps(config: Path) -> int | None:
+def _limit_reached(paths: RunPaths, steps: int, budget: Budget) -> bool:
+    """Whether the run's checkpoint at `steps` reached the budget: the suite's steps, or the limits of the
+    run's saved config against the training minutes its trainer.json records."""
+    minutes = saved_minutes(paths.run_dir)
+    overrides = [f"train.total_steps={budget.steps}"] if budget.steps is not None else []
     try:
-        return int(yaml.safe_load(config.read_text())["train"]["total_steps"])
-    except (OSError, ValueError, KeyError, TypeError, yaml.YAMLError):
-        return None
+        config = load_config(str(paths.config), overrides)
+    except UserError:
+        return False  # a resumed attempt fails on it, and its record says why
+    return limit_reached(config, steps, *(minutes or (0.0, 0.0))) is not None
 
 
 @dataclass(frozen=True)
@@ -127,7 +125,7 @@ class RunStatus:
 
     state: str
     steps: int | None = None
-    train_s: float = 0.0
+    minutes: float | None = None  # training minutes (wall) at its checkpoint, as its trainer counted them
     error: str | None = None
     busy_pid: int | None = None
     summary: dict[str, Any] | None = None
@@ -151,7 +149,7 @@ class RunStatus:
         return {
             "state": self.state,
             "steps": self.steps,
-            "train_s": round(self.train_s, 1),
+            "minutes": None if self.minutes is None else round(self.minutes, 2),
             "error": self.error,
             "eval": self.summary,
         }
@@ -162,18 +160,15 @@ def run_status(out: Path, run: RunSpec, budget: Budget) -> RunStatus:
     paths = RunPaths(out, run.name)
     record = RunRecord.load(paths.record)
     busy = _busy_pid(paths)
+    model, minutes = last_model(paths.run_dir), saved_minutes(paths.run_dir)
+    steps = saved_steps(model) if model is not None else None
+    wall = minutes[0] if minutes is not None else None
     if paths.eval_json.is_file():
-        steps = saved_steps(paths.last_model)
-        return RunStatus("done", steps, record.train_s, record.error, busy, _eval_summary(paths.eval_json))
-    if not paths.last_model.is_file():
-        return RunStatus("pending", None, record.train_s, record.error, busy)
-    steps = saved_steps(paths.last_model)
-    total = budget.steps if budget.steps is not None else _total_steps(paths.config)
-    finished = steps is not None and total is not None and steps >= total
-    # An attempt the trainer stopped at its time budget took at least the minutes it was granted.
-    if budget.seconds is not None and record.train_s >= budget.seconds:
-        finished = True
-    return RunStatus("trained" if finished else "interrupted", steps, record.train_s, record.error, busy)
+        return RunStatus("done", steps, wall, record.error, busy, _eval_summary(paths.eval_json))
+    if model is None:
+        return RunStatus("pending", None, None, record.error, busy)
+    finished = steps is not None and _limit_reached(paths, steps, budget)
+    return RunStatus("trained" if finished else "interrupted", steps, wall, record.error, busy)
 
 
 def _eval_summary(path: Path) -> dict[str, Any] | None:

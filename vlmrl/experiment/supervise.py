@@ -15,14 +15,13 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 from vlmrl.experiment.runfiles import write_json
 
 POLL_S = 0.5  # how often a child and the stop flag are looked at
-HEARTBEAT_S = 30.0  # suite.json and the runs' wall time are saved this often while runs go on
+HEARTBEAT_S = 30.0  # suite.json is saved this often while runs go on
 BUDGET_LINE = (
     "vlmrl train: stopped at its time budget"  # `vlmrl train`'s closing line when its budget ends it
 )
@@ -70,11 +69,9 @@ def supervise(
     log_path: Path,
     pid_path: Path,
     stop: StopFlag,
-    *,
-    on_tick: Callable[[float], None] | None = None,
 ) -> Attempt:
     """Run `python -m vlmrl ARGV` to its end, its output appended to `log_path` and its pid in `pid_path`
-    while it runs; SIGINT it once for each level `stop` rises to; `on_tick(elapsed_s)` every HEARTBEAT_S."""
+    while it runs; SIGINT it once for each level `stop` rises to."""
     command = [sys.executable, "-m", "vlmrl", *argv]
     log_path.parent.mkdir(parents=True, exist_ok=True)
     restore_sigint()
@@ -93,7 +90,6 @@ def supervise(
         )
         write_json(pid_path, {"pid": process.pid, "host": socket.gethostname(), "kind": kind})
         sent = 0  # SIGINTs sent
-        last_tick = started
         try:
             while True:
                 try:
@@ -105,10 +101,6 @@ def supervise(
                     if stop.level > sent:
                         process.send_signal(signal.SIGINT)
                         sent += 1
-                    now = time.monotonic()
-                    if on_tick is not None and now - last_tick >= HEARTBEAT_S:
-                        last_tick = now
-                        on_tick(now - started)
                 except KeyboardInterrupt:  # a Ray task being cancelled: forward it like the suite's stop
                     stop.level += 1
         finally:

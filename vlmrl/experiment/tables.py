@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,7 @@ def print_results(current: dict[str, RunStatus]) -> None:
     print(f"{'run':<{width}}  {'state':<11} {'steps':>8} {'train_min':>9}  test (SR RC CS AS)")
     for name, status in current.items():
         steps = "-" if status.steps is None else str(status.steps)
-        minutes = f"{status.train_s / 60:.1f}" if status.train_s and math.isfinite(status.train_s) else "-"
+        minutes = f"{status.minutes:.1f}" if status.minutes is not None else "-"
         print(
             f"{name:<{width}}  {status.state:<11} {steps:>8} {minutes:>9}  {format_summary(status.summary)}"
         )

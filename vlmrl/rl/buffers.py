@@ -16,6 +16,7 @@ import numpy as np
 from stable_baselines3.common.buffers import DictReplayBuffer, DictRolloutBuffer
 from stable_baselines3.common.type_aliases import DictReplayBufferSamples
 
+from vlmrl.core.errors import UserError
 from vlmrl.core.state import DrivingState
 from vlmrl.rl.labeller import RewardLabeller
 
@@ -136,31 +137,52 @@ class LabelledReplayBuffer(DictReplayBuffer):
         )
 
     def save_to(self, directory: Path) -> None:
-        """Write the used rows (one .npy per array) and the counters; every stored row must be labelled."""
+        """Write the used rows (one .npy per array) and buffer.json (counters, array names, rows used);
+        every stored row must be labelled."""
         if self.rows_labelled != self.rows_added:
             raise RuntimeError("flush the labeller before saving the replay buffer")
         directory.mkdir(parents=True, exist_ok=True)
         used = self.buffer_size if self.full else self.pos
-        for name, array in self._arrays().items():
+        arrays = self._arrays()
+        for name, array in arrays.items():
             np.save(directory / f"{name}.npy", array[:used])
-        meta = {"pos": self.pos, "full": self.full, "rows_added": self.rows_added, "n_envs": self.n_envs}
+        meta = {
+            "pos": self.pos,
+            "full": self.full,
+            "rows_added": self.rows_added,
+            "n_envs": self.n_envs,
+            "rows_used": used,
+            "arrays": list(arrays),
+        }
         (directory / "buffer.json").write_text(json.dumps(meta))
 
     def load_from(self, directory: Path) -> None:
-        """Restore what `save_to` wrote into this (same-shaped) buffer."""
-        meta = json.loads((directory / "buffer.json").read_text())
-        if meta["n_envs"] != self.n_envs:
-            raise ValueError(
-                f"replay buffer was saved with {meta['n_envs']} envs, this run has {self.n_envs}"
+        """Restore what `save_to` wrote into this buffer; UserError naming the file that is missing,
+        unreadable or shaped for another buffer (the run cannot be resumed from it)."""
+        try:
+            meta = json.loads((directory / "buffer.json").read_text())
+            pos, full, rows_added, n_envs = (
+                int(meta["pos"]),
+                bool(meta["full"]),
+                int(meta["rows_added"]),
+                int(meta["n_envs"]),
+            )
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise UserError(f"replay buffer {directory / 'buffer.json'} cannot be read: {exc}") from None
+        if n_envs != self.n_envs:
+            raise UserError(
+                f"replay buffer {directory} was saved with {n_envs} envs, this run has {self.n_envs}"
             )
         for name, array in self._arrays().items():
-            saved = np.load(directory / f"{name}.npy", mmap_mode="r")
+            path = directory / f"{name}.npy"
+            try:
+                saved = np.load(path, mmap_mode="r")
+            except (OSError, ValueError, EOFError) as exc:
+                raise UserError(f"replay buffer {path} cannot be read: {exc}") from None
             if saved.shape[1:] != array.shape[1:] or len(saved) > len(array):
-                raise ValueError(
-                    f"replay buffer {name}: saved shape {saved.shape} does not fit {array.shape}"
-                )
+                raise UserError(f"replay buffer {path}: saved shape {saved.shape} does not fit {array.shape}")
             array[: len(saved)] = saved
-        self.pos, self.full, self.rows_added = meta["pos"], meta["full"], meta["rows_added"]
+        self.pos, self.full, self.rows_added = pos, full, rows_added
         self.transitions_labelled = self.rows_added * self.n_envs
 
     def _arrays(self) -> dict[str, np.ndarray]:

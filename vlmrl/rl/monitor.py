@@ -3,7 +3,12 @@
 `EpisodeTracker` turns each step's DrivingStates into finished-episode records and keeps the last
 `window` of them (the paper's training metrics are over the last 100 episodes). `TrainingCallback`
 feeds it from SB3, writes CSV/TensorBoard rows, draws the progress bar, saves checkpoints and stops the
-run cleanly when asked (Ctrl-C).
+run cleanly when asked (a stop signal, a spent time budget).
+
+SB3 counts a vector step before it calls the callback and stores the step's transition after, so the
+callback never sees model and replay buffer agree on the current step. A checkpoint due at step S is
+therefore taken at the callback of the step after, where everything stands just after step S; and when
+the callback ends training it stores the current transition itself, which SB3 would drop.
 """
 
 from __future__ import annotations
@@ -12,10 +17,11 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
 from vlmrl.metrics import EpisodeAccumulator, EpisodeRecord, summarize, termination_shares
 from vlmrl.rl.buffers import STATE_INFO_KEY
@@ -75,14 +81,17 @@ class TrainingCallback(BaseCallback):
         total_steps: int,
         log_every: int,
         checkpoint_every: int | None,
-        save_checkpoint: Callable[[int], None] | None,
+        save_checkpoint: Callable[[int, bool], None] | None,
         show_progress: bool = True,
         measure_from: int = 0,
-        step_hook: Callable[[int], bool] | None = None,
+        budget_spent: Callable[[], bool] | None = None,
+        validation_due: Callable[[], bool] | None = None,
     ) -> None:
-        """`step_hook(num_timesteps)` runs after every step; returning True ends the run (its budget is spent)."""
+        """`save_checkpoint(step, validate)` writes a checkpoint (every `checkpoint_every` steps, and with
+        `validate` whenever `validation_due()`); `budget_spent()` True ends the run."""
         super().__init__()
-        self.step_hook = step_hook
+        self.budget_check = budget_spent
+        self.validation_due = validation_due
         self.budget_spent = False
         self.measure_from = measure_from
         self.window_start: dict[str, float] | None = None  # counters when the measured window began
@@ -123,6 +132,11 @@ class TrainingCallback(BaseCallback):
             self.bar.refresh()
 
     def _on_step(self) -> bool:
+        if self.save_checkpoint is not None:
+            stored = self.num_timesteps - self.training_env.num_envs  # the step SB3 has stored last
+            timed = self.validation_due is not None and self.validation_due()
+            if timed or self.checkpoint_due(stored):
+                self.checkpoint(stored, validate=timed)
         self.tracker.observe(self.locals["infos"], self.locals["dones"])
         now = time.perf_counter()
         if self.num_timesteps >= self.measure_from:
@@ -139,15 +153,51 @@ class TrainingCallback(BaseCallback):
         if self.num_timesteps >= self.next_log:
             self.next_log += self.log_every
             self.write_log_row()
-        if self.checkpoint_every and self.save_checkpoint and self.num_timesteps >= self.next_checkpoint:
-            self.next_checkpoint += self.checkpoint_every
-            self.save_checkpoint(self.num_timesteps)
-        if self.step_hook is not None and self.step_hook(self.num_timesteps):
+        if self.budget_check is not None and self.budget_check():
             self.budget_spent = True
         if self.bar is not None and now - self._last_draw >= PROGRESS_INTERVAL_S:
             self._last_draw = now
             self.draw()
-        return not (self.stop_requested or self.budget_spent)
+        if self.stop_requested or self.budget_spent:
+            self._store_cut_transition()
+            return False
+        return True
+
+    def checkpoint_due(self, step: int) -> bool:
+        """Whether a periodic checkpoint falls due at `step` (the first step at or past the next multiple)."""
+        return bool(self.checkpoint_every) and step >= self.next_checkpoint
+
+    def checkpoint(self, step: int, validate: bool) -> None:
+        """Save the checkpoint of `step` (this step, or the one before while SB3 has not stored this one):
+        the model is saved with `step` as its step count."""
+        assert self.save_checkpoint is not None
+        if self.checkpoint_due(step):
+            assert self.checkpoint_every is not None
+            self.next_checkpoint = (step // self.checkpoint_every + 1) * self.checkpoint_every
+        counted = self.model.num_timesteps
+        self.model.num_timesteps = step
+        try:
+            self.save_checkpoint(step, validate)
+        finally:
+            self.model.num_timesteps = counted
+
+    def _store_cut_transition(self) -> None:
+        """Store the transition of the step that ends training, as SB3's off-policy loop would have after
+        this callback (it returns without it); on-policy (PPO) the unfinished rollout is dropped anyway."""
+        replay_buffer = self.locals.get("replay_buffer")
+        if replay_buffer is None:
+            return
+        model = cast(OffPolicyAlgorithm, self.model)
+        infos, dones = self.locals["infos"], self.locals["dones"]
+        model._update_info_buffer(infos, dones)
+        model._store_transition(
+            replay_buffer,
+            self.locals["buffer_actions"],
+            self.locals["new_obs"],
+            self.locals["rewards"],
+            dones,
+            infos,
+        )
 
     def _on_training_end(self) -> None:
         self.write_log_row()

@@ -7,39 +7,68 @@ Run folder layout:
   validation.csv              each validation of a checkpoint: step, training minutes (wall, CPU), gradient
                               steps, SR, RC, CR, CS, AS, DS
   best/                       model.zip and validation.json of the best validated checkpoint (BEST_RULE)
-  last/                       model.zip, replay_buffer/ (SAC), trainer.json: what --resume continues
-Everything that can fail on bad input (unknown method, missing weights, unreachable CARLA, unknown map)
-is checked before anything is written.
+  last/                       model.zip, replay_buffer/ (SAC), trainer.json (episode tracker, training
+                              minutes): what --resume continues
+Everything that can fail on bad input (unknown method, missing weights, unreachable CARLA, unknown map,
+a damaged checkpoint to resume) is checked before anything is written, and a fresh start that fails
+before its first checkpoint removes what it created. SIGINT and SIGTERM stop the run with a checkpoint
+(a second one stops it at once). Checkpoints are written beside their target and swapped in whole, so a
+crash while one is written leaves the previous one (docs/reliability.md).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vlmrl.config import ExperimentConfig, dump_config, load_config
 from vlmrl.core.errors import UserError
+from vlmrl.rl.checkpoints import (
+    BEST_DIR,
+    CHECKPOINTS_DIR,
+    CONFIG_FILE,
+    LAST_DIR,
+    MODEL_FILE,
+    REPLAY_DIR,
+    TRAINER_FILE,
+    ResumePoint,
+    check_resume,
+    last_model,
+    replace_folder,
+    trainer_document,
+)
 from vlmrl.rl.profiles import default_profile, profile_changes
 
 if TYPE_CHECKING:
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import VecEnv
 
     from vlmrl.rl.algorithms import LabelledPPO, LabelledSAC
     from vlmrl.rl.labeller import RewardLabeller
-    from vlmrl.rl.monitor import EpisodeTracker
+    from vlmrl.rl.monitor import EpisodeTracker, TrainingCallback
 
-CONFIG_FILE = "config.yaml"
-LAST_DIR = "last"
-BEST_DIR = "best"
+__all__ = [
+    "BEST_DIR",
+    "CONFIG_FILE",
+    "LAST_DIR",
+    "Trainer",
+    "TrainingClock",
+    "check_run_dir",
+    "resolve_config",
+]
+
 VALIDATION_FILE = "validation.csv"
 VALIDATION_COLUMNS = ("step", "minutes", "cpu_minutes", "gradient_steps", "SR", "RC", "CR", "CS", "AS", "DS")
 BEST_RULE = "highest validation SR, then highest RC, then lowest CR; a tie keeps the earlier checkpoint"
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 # validate(model, checkpoint zip) -> the summary of its episodes on the validation routes (SR, RC, CR, ...)
 Validator = Callable[[Any, Path], dict[str, float]]
@@ -61,11 +90,12 @@ class TrainingSummary:
     env_steps_per_second: float
     gradient_updates: int
     updates_per_second: float
-    interrupted: bool
+    interrupted: bool  # stopped by SIGINT or SIGTERM (`stop_signal`)
     budget_spent: bool  # stopped by train.budget_minutes / budget_cpu_minutes
     metrics: dict[str, float]
     labeller: dict[str, float] = field(default_factory=dict)
     window: dict[str, float] = field(default_factory=dict)  # rates from `measure_from` to the end
+    stop_signal: int | None = None  # the signal number that stopped it
 
 
 def resolve_config(
@@ -102,21 +132,23 @@ def default_run_dir(config: ExperimentConfig) -> Path:
     return Path("runs") / f"{config.name}-{time.strftime('%Y%m%d-%H%M%S')}"
 
 
-def check_run_dir(run_dir: Path, resume: bool) -> None:
-    """UserError unless the folder can be started (new or empty) or resumed (has last/model.zip)."""
+def check_run_dir(run_dir: Path, resume: bool = False) -> None:
+    """UserError unless the folder can be started (new or empty) or, with `resume`, resumed (every file
+    of its last/ checkpoint whole: `check_resume`)."""
     if resume:
-        if not (run_dir / LAST_DIR / "model.zip").is_file():
-            raise UserError(f"nothing to resume in {run_dir}: it has no {LAST_DIR}/model.zip checkpoint")
-    elif run_dir.exists() and any(run_dir.iterdir()):
+        check_resume(run_dir)
+        return
+    if run_dir.exists() and not run_dir.is_dir():
+        raise UserError(f"run dir {run_dir} is a file: choose another --run-dir")
+    if not run_dir.exists() or not any(run_dir.iterdir()):
+        return
+    if (run_dir / CONFIG_FILE).is_file() and last_model(run_dir) is None:
         raise UserError(
-            f"run dir {run_dir} is not empty: pass --resume to continue it or choose another --run-dir"
+            f"run dir {run_dir} holds a start that was killed before its first checkpoint (a {CONFIG_FILE}, "
+            f"no {LAST_DIR}/{MODEL_FILE}): nothing in it can be resumed; delete it or choose another --run-dir"
         )
-
-
-def load_run_config(run_dir: Path, steps: int | None) -> ExperimentConfig:
-    """The saved config of a run (its total steps raised to `steps` if given)."""
-    return load_config(
-        str(run_dir / CONFIG_FILE), [f"train.total_steps={steps}"] if steps is not None else []
+    raise UserError(
+        f"run dir {run_dir} is not empty: pass --resume to continue it or choose another --run-dir"
     )
 
 
@@ -147,11 +179,13 @@ def resolve_device(name: str) -> str:
 
 
 class TrainingClock:
-    """Minutes of training since the run (or this resumption) started, wall and process CPU, with the
-    time spent validating left out, so that budgets and curves count training work only."""
+    """Minutes of training, wall and process CPU, counted on from the minutes a resumed run had spent, with
+    the time spent validating left out, so that budgets and curves count training work only, across
+    resumes."""
 
-    def __init__(self) -> None:
-        self._wall0, self._cpu0 = time.perf_counter(), time.process_time()
+    def __init__(self, minutes: float = 0.0, cpu_minutes: float = 0.0) -> None:
+        self._wall0 = time.perf_counter() - 60.0 * minutes
+        self._cpu0 = time.process_time() - 60.0 * cpu_minutes
 
     def minutes(self) -> float:
         """Wall-clock training minutes."""
@@ -175,7 +209,7 @@ class _Session:
     labeller: RewardLabeller
     tracker: EpisodeTracker
     model: LabelledSAC | LabelledPPO
-    clock: TrainingClock = field(default_factory=TrainingClock)
+    clock: TrainingClock
 
 
 class Trainer:
@@ -186,13 +220,14 @@ class Trainer:
         config: ExperimentConfig,
         run_dir: Path | None,
         *,
-        resume: bool = False,
+        resume: ResumePoint | None = None,
         show_progress: bool = True,
         checkpoints: bool = True,
         measure_from: int = 0,
         validator: Validator | None = None,
     ) -> None:
-        """`validator`, when given, scores checkpoints every `train.validate_every` steps; the best is kept."""
+        """`resume` (from `check_resume`) continues the run in `run_dir`; `validator`, when given, scores
+        checkpoints every `train.validate_every` steps and the best is kept."""
         self.config = config
         self.validator = validator if checkpoints and run_dir is not None else None
         self.measure_from = measure_from
@@ -200,32 +235,100 @@ class Trainer:
         self.resume = resume
         self.show_progress = show_progress
         self.checkpoints = checkpoints and run_dir is not None
+        self.stop_signal: int | None = None  # the SIGINT or SIGTERM that asked the run to stop
+        self._callback: TrainingCallback | None = None
+        self._fresh_dir: tuple[Path | None, frozenset[Path]] | None = None  # what a fresh start found
         self.method, self.encoder = check_runnable(config)
 
     def run(self) -> TrainingSummary:
-        """Train to `train.total_steps` (or until Ctrl-C), checkpointing as configured; the run's summary."""
+        """Train to `train.total_steps` (or a time budget, SIGINT or SIGTERM), checkpointing as configured;
+        the run's summary. Nothing is written before the session is built (on --resume: loaded)."""
         import torch
 
         torch.set_num_threads(self.config.train.torch_threads)
-        self._write_config()
-        session = self._build_session(resolve_device(self.config.train.device))
-        callback = self._callback(session)
-        start_step, start_updates = session.model.num_timesteps, session.model._n_updates
-        try:
-            wall, window = self._learn(session, callback)
-        finally:
-            session.labeller.close()
-            session.env.close()
+        with self._stop_signals():
+            session = self._build_session(resolve_device(self.config.train.device))
+            logger = None
+            try:
+                self._prepare_run_dir()
+                logger = self._logger()
+                session.model.set_logger(logger)
+                callback = self._callback = self._make_callback(session)
+                start_step, start_updates = session.model.num_timesteps, session.model._n_updates
+                wall, window = self._learn(session, callback)
+            except BaseException:
+                self._remove_failed_start()
+                raise
+            finally:
+                session.labeller.close()
+                session.env.close()
+                if logger is not None:
+                    logger.close()
         return self._summary(session, callback, start_step, start_updates, wall, window)
 
-    def _write_config(self) -> None:
-        """The resolved config into the run folder (created here, after every check has passed)."""
-        if self.run_dir is not None:
+    @contextmanager
+    def _stop_signals(self) -> Iterator[None]:
+        """While the run goes on, SIGINT and SIGTERM ask it to stop with a checkpoint; a second one stops
+        it at once (KeyboardInterrupt). The previous handlers are restored after."""
+
+        def request_stop(signum: int, frame: Any) -> None:
+            if self.stop_signal is not None:
+                raise KeyboardInterrupt
+            self.stop_signal = signum
+            if self._callback is not None:
+                self._callback.stop_requested = True
+
+        previous = {signum: signal.getsignal(signum) for signum in STOP_SIGNALS}
+        for signum in STOP_SIGNALS:
+            signal.signal(signum, request_stop)
+        try:
+            yield
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+
+    def _prepare_run_dir(self) -> None:
+        """A fresh start creates the folder and writes config.yaml, noting what it created; a resumed run
+        drops the log rows written past its checkpoint and rewrites config.yaml only if --steps changed it."""
+        if self.run_dir is None:
+            return
+        if self.resume is None:
+            created = self.run_dir
+            while not created.parent.exists():
+                created = created.parent
+            found = frozenset(self.run_dir.iterdir()) if self.run_dir.is_dir() else frozenset()
+            self._fresh_dir = (None if self.run_dir.exists() else created, found)
             self.run_dir.mkdir(parents=True, exist_ok=True)
-            (self.run_dir / CONFIG_FILE).write_text(dump_config(self.config))
+        else:
+            from vlmrl.rl.logs import STEP_COLUMN, trim_csv
+
+            trim_csv(self.run_dir / "progress.csv", STEP_COLUMN, self.resume.steps)
+            trim_csv(self.run_dir / VALIDATION_FILE, "step", self.resume.steps)
+        path, text = self.run_dir / CONFIG_FILE, dump_config(self.config)
+        if not path.is_file() or path.read_text() != text:
+            staging = path.with_name(f".{CONFIG_FILE}.{os.getpid()}.tmp")
+            staging.write_text(text)
+            os.replace(staging, path)
+
+    def _remove_failed_start(self) -> None:
+        """After a fresh start failed before its first checkpoint: remove what it created, nothing else."""
+        if self._fresh_dir is None or self.run_dir is None or last_model(self.run_dir) is not None:
+            return
+        created, found = self._fresh_dir
+        if created is not None:
+            shutil.rmtree(created, ignore_errors=True)
+            return
+        for entry in self.run_dir.iterdir():
+            if entry in found:
+                continue
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
 
     def _build_session(self, device: str) -> _Session:
-        """Env, labeller, episode tracker and model: fresh, or restored from `last/` on --resume."""
+        """Env, labeller, episode tracker, clock and model: fresh, or restored from `last/` on --resume;
+        reads only."""
         from vlmrl.rl.algorithms import LabelledSAC, build_model, load_model
         from vlmrl.rl.envs import make_vec_env
         from vlmrl.rl.labeller import RewardLabeller
@@ -241,19 +344,29 @@ class Trainer:
             torch_threads=train.labeller_threads,
         )
         tracker = EpisodeTracker(train.n_envs, train.metrics_window)
-        if self.resume:
-            last = self._last_dir()
-            model = load_model(config, str(last / "model.zip"), env, device)
-            tracker.load_state_dict(json.loads((last / "trainer.json").read_text()))
-        else:
+        if self.resume is None:
             model = build_model(config, env, device)
+            clock = TrainingClock()
+        else:
+            last = self._last_dir()
+            try:
+                model = load_model(config, str(last / MODEL_FILE), env, device)
+                tracker.load_state_dict(self.resume.tracker)
+            except (
+                Exception
+            ) as exc:  # SB3 raises anything from zip, pickle, torch or the policy's constructor
+                reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+                raise UserError(
+                    f"cannot resume {self.run_dir}: its {LAST_DIR}/{MODEL_FILE} or {TRAINER_FILE} does not "
+                    f"load ({type(exc).__name__}: {reason}); start afresh with another --run-dir"
+                ) from None
+            clock = TrainingClock(self.resume.minutes, self.resume.cpu_minutes)
         model.attach_labeller(labeller)
-        if self.resume and isinstance(model, LabelledSAC):
-            model.replay_buffer.load_from(self._last_dir() / "replay_buffer")
-        model.set_logger(self._logger())
-        return _Session(env, labeller, tracker, model)
+        if self.resume is not None and isinstance(model, LabelledSAC):
+            model.replay_buffer.load_from(self._last_dir() / REPLAY_DIR)
+        return _Session(env, labeller, tracker, model, clock)
 
-    def _logger(self):
+    def _logger(self) -> Logger:
         """SB3 logger writing progress.csv (resumable) and TensorBoard events, or nothing without a run dir."""
         from stable_baselines3.common.logger import Logger, TensorBoardOutputFormat
 
@@ -264,48 +377,49 @@ class Trainer:
         csv = ResumableCsvFormat(str(self.run_dir / "progress.csv"))
         return Logger(str(self.run_dir), [csv, TensorBoardOutputFormat(str(self.run_dir))])
 
-    def _callback(self, session: _Session):
-        """The training callback: metrics, progress bar, periodic checkpoints and stop requests."""
+    def _make_callback(self, session: _Session) -> TrainingCallback:
+        """The training callback: metrics, progress bar, periodic (and timed) checkpoints, budgets, stops."""
         from vlmrl.rl.monitor import TrainingCallback
 
-        train = self.config.train
+        train, clock = self.config.train, session.clock
 
         validate_every = train.validate_every if self.validator is not None else 0
         next_validation = (
             (session.model.num_timesteps // validate_every + 1) * validate_every if validate_every else 0
         )
-
         every_minutes = train.validate_every_minutes if self.validator is not None else None
-        next_minutes = every_minutes
+        next_minutes = (clock.minutes() // every_minutes + 1) * every_minutes if every_minutes else 0.0
 
-        def save_checkpoint(step: int, validate: bool = False) -> None:
+        def save_checkpoint(step: int, validate: bool) -> None:
             nonlocal next_validation
             assert self.run_dir is not None
-            (self.run_dir / "checkpoints").mkdir(exist_ok=True)
-            path = self.run_dir / "checkpoints" / f"model_{step}_steps.zip"
-            session.model.save(path)
+            (self.run_dir / CHECKPOINTS_DIR).mkdir(exist_ok=True)
+            path = self.run_dir / CHECKPOINTS_DIR / f"model_{step}_steps.zip"
+            staging = path.with_name(f".{path.name}.tmp")
+            session.model.save(staging)
+            os.replace(staging, path)
             if validate_every and step >= next_validation:
                 next_validation = (step // validate_every + 1) * validate_every
                 validate = True
-            if validate:
+            if validate and self.stop_signal is None:  # a stop signal leaves no time to validate
                 self._validate(session, step, path)
             self._save_last(session)
 
-        def on_step(step: int) -> bool:
+        def validation_due() -> bool:
             nonlocal next_minutes
-            if every_minutes and next_minutes is not None and session.clock.minutes() >= next_minutes:
-                next_minutes = (session.clock.minutes() // every_minutes + 1) * every_minutes
-                save_checkpoint(step, validate=True)
-            spent_wall = train.budget_minutes is not None and session.clock.minutes() >= train.budget_minutes
-            spent_cpu = (
-                train.budget_cpu_minutes is not None
-                and session.clock.cpu_minutes() >= train.budget_cpu_minutes
+            if clock.minutes() < next_minutes:
+                return False
+            next_minutes = (clock.minutes() // every_minutes + 1) * every_minutes
+            return True
+
+        def budget_spent() -> bool:
+            wall, cpu = train.budget_minutes, train.budget_cpu_minutes
+            return (wall is not None and clock.minutes() >= wall) or (
+                cpu is not None and clock.cpu_minutes() >= cpu
             )
-            return spent_wall or spent_cpu
 
-        timed = every_minutes is not None or train.budget_minutes or train.budget_cpu_minutes
-
-        return TrainingCallback(
+        timed_budget = train.budget_minutes is not None or train.budget_cpu_minutes is not None
+        callback = TrainingCallback(
             session.tracker,
             session.labeller,
             total_steps=train.total_steps,
@@ -314,34 +428,31 @@ class Trainer:
             save_checkpoint=save_checkpoint if self.checkpoints else None,
             show_progress=self.show_progress,
             measure_from=self.measure_from,
-            step_hook=on_step if timed else None,
+            budget_spent=budget_spent if timed_budget else None,
+            validation_due=validation_due if every_minutes else None,
         )
+        callback.stop_requested = self.stop_signal is not None
+        return callback
 
-    def _learn(self, session: _Session, callback) -> tuple[float, dict[str, float]]:
-        """SB3's learn() with Ctrl-C turned into a clean stop; (wall seconds, steady-state rates)."""
+    def _learn(self, session: _Session, callback: TrainingCallback) -> tuple[float, dict[str, float]]:
+        """SB3's learn() to the run's total steps, a time budget or a stop signal, then the last checkpoint
+        (the periodic one too when it falls due on the last step); (wall seconds, steady-state rates)."""
         model = session.model
-        previous_handler = signal.getsignal(signal.SIGINT)
-
-        def request_stop(signum: int, frame: Any) -> None:
-            callback.stop_requested = True
-            signal.signal(signal.SIGINT, signal.default_int_handler)  # a second Ctrl-C interrupts at once
-
-        signal.signal(signal.SIGINT, request_stop)
         started = time.perf_counter()
-        try:
-            model.learn(
-                total_timesteps=max(self.config.train.total_steps - model.num_timesteps, 0),
-                callback=callback,
-                log_interval=None,
-                reset_num_timesteps=not self.resume,
-            )
-            session.labeller.flush()
-            wall = time.perf_counter() - started
-            window = callback.window_rates()
-            if self.checkpoints:
+        model.learn(
+            total_timesteps=max(self.config.train.total_steps - model.num_timesteps, 0),
+            callback=callback,
+            log_interval=None,
+            reset_num_timesteps=self.resume is None,
+        )
+        session.labeller.flush()
+        wall = time.perf_counter() - started
+        window = callback.window_rates()
+        if self.checkpoints:
+            if callback.checkpoint_due(model.num_timesteps):
+                callback.checkpoint(model.num_timesteps, validate=False)
+            else:
                 self._save_last(session)
-        finally:
-            signal.signal(signal.SIGINT, previous_handler)
         return wall, window
 
     def _summary(
@@ -366,6 +477,7 @@ class Trainer:
             gradient_updates=updates,
             updates_per_second=updates / wall if wall > 0 else 0.0,
             interrupted=callback.stop_requested,
+            stop_signal=self.stop_signal,
             budget_spent=callback.budget_spent,
             metrics=session.tracker.metrics(),
             labeller=session.labeller.stats(),
@@ -395,7 +507,7 @@ class Trainer:
         staging = best.with_name(f"{BEST_DIR}.tmp")
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
-        shutil.copyfile(checkpoint, staging / "model.zip")
+        shutil.copyfile(checkpoint, staging / MODEL_FILE)
         document = {
             "step": step,
             "checkpoint": checkpoint.name,
@@ -403,26 +515,25 @@ class Trainer:
             "summary": summary,
         } | counts
         (staging / "validation.json").write_text(json.dumps(document, indent=2, allow_nan=True))
-        shutil.rmtree(best, ignore_errors=True)
-        staging.rename(best)
+        replace_folder(staging, best)
 
     def _last_dir(self) -> Path:
         assert self.run_dir is not None
         return self.run_dir / LAST_DIR
 
     def _save_last(self, session: _Session) -> None:
-        """Model, replay buffer (SAC) and tracker state, swapped in atomically as `last/`."""
+        """Model, replay buffer (SAC), tracker state and training minutes, swapped in whole as `last/`."""
         from vlmrl.rl.algorithms import LabelledSAC
 
-        model, tracker = session.model, session.tracker
+        model, tracker, clock = session.model, session.tracker, session.clock
         session.labeller.flush()
         last = self._last_dir()
         staging = last.with_name(f"{LAST_DIR}.tmp")
         shutil.rmtree(staging, ignore_errors=True)
         staging.mkdir()
-        model.save(staging / "model.zip")
+        model.save(staging / MODEL_FILE)
         if isinstance(model, LabelledSAC):
-            model.replay_buffer.save_to(staging / "replay_buffer")
-        (staging / "trainer.json").write_text(json.dumps(tracker.state_dict()))
-        shutil.rmtree(last, ignore_errors=True)
-        staging.rename(last)
+            model.replay_buffer.save_to(staging / REPLAY_DIR)
+        document = trainer_document(tracker.state_dict(), clock.minutes(), clock.cpu_minutes())
+        (staging / TRAINER_FILE).write_text(json.dumps(document))
+        replace_folder(staging, last)

@@ -205,7 +205,7 @@ class CarlaWorld:
         try:
             if self.client is not None:
                 try:
-                    self.actors.destroy(self.client)
+                    self._destroy_ours()
                     if self.tm is not None:
                         self.tm.set_synchronous_mode(False)
                     if self.world is not None and self._original_settings is not None:
@@ -263,12 +263,14 @@ class CarlaWorld:
             cmap = world.get_map()  # the whole OpenDRIVE in one answer: seconds for large towns
         finally:
             self.client.set_timeout(self.config.timeout_s)
+        self.world = world  # from here on, close() puts the server's settings back
+        self._episode = world.id  # actor ids are ours only in this episode of this server
         settings = world.get_settings()
         settings.synchronous_mode = True
         settings.fixed_delta_seconds = DT
         settings.no_rendering_mode = self.frame_source != "camera"  # BEV frames need no rendering
         world.apply_settings(settings)
-        tm = self.client.get_trafficmanager(self.tm_port)
+        self.tm = tm = self.client.get_trafficmanager(self.tm_port)
         tm.set_synchronous_mode(True)
         tm.set_hybrid_physics_mode(True)
         tm.set_hybrid_physics_radius(self.config.hybrid_physics_radius_m)
@@ -284,7 +286,7 @@ class CarlaWorld:
             )
         self._map_digest = digest
         graph = graph_of(cmap, name)
-        self.world, self.tm, self.graph, self._cmap = world, tm, graph, cmap
+        self.graph, self._cmap = graph, cmap
         self._heights = spawn_heights(cmap, graph)
         library = world.get_blueprint_library()
         self._ego_blueprint = library.find(EGO_BLUEPRINT)
@@ -295,7 +297,7 @@ class CarlaWorld:
             for kind in ("sensor.other.collision", "sensor.other.lane_invasion", "sensor.camera.rgb")
         }
         self._lights = self._match_lights(world)
-        world.tick(self.config.timeout_s)
+        world.tick(max(self.config.timeout_s, LOAD_TIMEOUT_S))  # the first synchronous frame of a fresh town
 
     def _load_world(self) -> Any:
         """The requested CARLA level, or our OpenDRIVE generated as a world."""
@@ -354,15 +356,13 @@ class CarlaWorld:
         try:
             if self.server is not None and (not self.server.alive() or attempt > 1):
                 self.server.stop()
+                self.actors.forget()  # gone with the server
                 self.server.start(self.host)
                 self.server.wait_until_ready(self.host, self.config.startup_timeout_s)
             self.client, self.server_version = connect(self.host, self.port, self.config.timeout_s)
         except UserError as exc:
             raise RuntimeError(str(exc)) from exc  # one more failed attempt
-        try:
-            self.actors.destroy(self.client)  # the same server still has them
-        except RuntimeError:
-            self.actors.forget()
+        self._destroy_ours()
         self._forget_handles()
         self._open()
         self._spawn_background(self.n_vehicles, self.rng, self._ego_centre())
@@ -374,6 +374,18 @@ class CarlaWorld:
             f"reconnected to the CARLA server at {self.host}:{self.port} after: {cause}", stacklevel=3
         )
 
+    def _same_episode(self) -> bool:
+        """Whether the server still runs the episode our actor ids belong to (a restarted server or a
+        reloaded world reuses ids for other actors, which must never be destroyed)."""
+        return self.world is not None and self.client.get_world().id == self._episode
+
+    def _destroy_ours(self) -> None:
+        """Destroy our actors where the server still has them; forget them where it cannot."""
+        if self._same_episode():
+            self.actors.destroy(self.client)
+        else:
+            self.actors.forget()
+
     def _forget_handles(self) -> None:
         self._ego = None
         self._vehicles.clear()
@@ -384,7 +396,7 @@ class CarlaWorld:
     # --------------------------------------------------------------------------------- actors
 
     def _reset_actors(self) -> None:
-        self.actors.destroy(self.client)
+        self._destroy_ours()
         self._forget_handles()
         self._ego_pose = None
         self.tm.set_random_device_seed(self._tm_seed)

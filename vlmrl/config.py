@@ -270,9 +270,7 @@ class TrainConfig(Section):
         description="env steps between evaluations on the validation routes at a checkpoint (0: never); "
         "the best checkpoint is kept in best/",
     )
-    validation_routes: int = Field(
-        10, ge=1, le=10, description="how many of the map's 10 validation routes to drive"
-    )
+    validation_routes: int = Field(10, ge=1, description="how many of the map's validation routes to drive")
     validate_every_minutes: float | None = Field(
         None, gt=0, description="also validate every this many minutes of training (validation excluded)"
     )

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -25,10 +26,18 @@ carla = pytest.importorskip("carla", reason="the carla client library is not ins
 
 @pytest.fixture
 def closed_port() -> int:
-    """A local port nothing listens on (bound, read, released)."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A local port nothing listens on (bound, then released), low enough that its streaming, parallel-env
+    and Traffic Manager ports (+1, +10 k, +6000) stay valid."""
+    rng = random.Random()
+    for _ in range(200):
+        port = rng.randrange(20000, 30000, 10)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+    raise RuntimeError("no free local port found between 20000 and 30000")
 
 
 def test_connect_to_a_closed_port_fails_within_the_timeout_in_one_line(closed_port):

@@ -284,3 +284,28 @@ def test_with_reconnects_gives_up_after_the_bounded_attempts_with_the_last_cause
     with pytest.raises(ValueError):  # not a server failure: no reconnect
         with_reconnects(lambda: int("x"), reconnect, 3, lost)
     assert attempts == [1, 2, 3]
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="process groups are POSIX")
+def test_a_world_whose_started_server_never_answers_fails_in_one_line_and_stops_it(tmp_path, closed_port):
+    from vlmrl.carla import CarlaWorld
+
+    root = make_root(tmp_path)
+    config = CarlaConfig.model_validate(
+        {"port": closed_port, "carla_root": str(root), "startup_timeout_s": 1.5, "server_args": ["-fps=15"]}
+    )
+    with pytest.raises(UserError, match=f"did not answer on port {closed_port}") as caught:
+        CarlaWorld("grid_small", config)
+    assert len(str(caught.value).splitlines()) == 1
+    assert wait_for(root / "args.txt").endswith("-fps=15")
+    assert not alive(int(wait_for(root / "child.pid")))
+
+
+def test_a_world_on_an_unknown_map_fails_before_connecting(closed_port):
+    from vlmrl.carla import CarlaWorld
+
+    config = CarlaConfig.model_validate({"port": closed_port, "launch": "never"})
+    started = time.monotonic()
+    with pytest.raises(UserError, match="unknown map 'no_such_town'"):
+        CarlaWorld("no_such_town", config)
+    assert time.monotonic() - started < 0.5  # no connection attempt (that would wait timeout_s)

@@ -168,3 +168,28 @@ def closed_port() -> int:
     with socket.socket() as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]
+
+
+def test_camera_frame_env_takes_the_vlm_frame_from_the_worlds_camera_once_per_step():
+    """carla.frame_source: camera routes the env's vlm_frame() to the world's camera_frame(); here the
+    world is the simulator with a camera_frame() of its own (a CarlaWorld needs a server)."""
+    from vlmrl.maps import load_map
+    from vlmrl.sim.world import SimWorld
+    from vlmrl.worlds import CameraFrameEnv
+
+    class CameraSim(SimWorld):
+        frame_source = "camera"
+        calls = 0
+
+        def camera_frame(self) -> np.ndarray:
+            self.calls += 1
+            return np.full((224, 224, 3), self.frame % 256, dtype=np.uint8)
+
+    world = CameraSim(load_map("grid_small"), seed=0)
+    env = CameraFrameEnv(world, traffic="empty", seed=0)
+    env.reset(seed=0)
+    assert env.vlm_frame()[0, 0, 0] == world.frame and env.vlm_frame() is env.vlm_frame()
+    assert world.calls == 1
+    env.step(np.array([0.0, 0.5]))
+    assert env.vlm_frame()[0, 0, 0] == world.frame % 256 and world.calls == 2
+    env.close()

@@ -309,3 +309,17 @@ def test_a_world_on_an_unknown_map_fails_before_connecting(closed_port):
     with pytest.raises(UserError, match="unknown map 'no_such_town'"):
         CarlaWorld("no_such_town", config)
     assert time.monotonic() - started < 0.5  # no connection attempt (that would wait timeout_s)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--port", "0"], "--port must be a TCP port in 1..65535, got 0"),
+        (["--n-envs", "0"], "--n-envs must be at least 1, got 0"),
+        (["--port", "65000"], "exceed 65535"),
+    ],
+)
+def test_doctor_rejects_bad_arguments_in_one_line(argv, message, capsys):
+    assert main(["doctor", *argv]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err

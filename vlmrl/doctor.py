@@ -1,4 +1,4 @@
-"""`vlmrl doctor`: what is installed and reachable on this machine; always exits 0."""
+"""`vlmrl doctor`: what is installed and reachable on this machine; exits 0 (2 only for bad arguments)."""
 
 from __future__ import annotations
 
@@ -46,12 +46,14 @@ def run(args: argparse.Namespace) -> int:
 
     config = load_config(args.config)
     carla_cfg = config.carla
-    if args.host:
+    if args.host is not None:
         carla_cfg.host = args.host
-    if args.port:
+    if args.port is not None:
+        if not 1 <= args.port <= 65535:
+            raise UserError(f"--port must be a TCP port in 1..65535, got {args.port}")
         carla_cfg.port = args.port
         carla_cfg.ports = None
-    n_envs = args.n_envs or config.train.n_envs
+    n_envs = args.n_envs if args.n_envs is not None else config.train.n_envs
     if n_envs < 1:
         raise UserError(f"--n-envs must be at least 1, got {n_envs}")
     host = carla_cfg.host

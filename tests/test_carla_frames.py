@@ -193,3 +193,25 @@ def test_camera_frame_env_takes_the_vlm_frame_from_the_worlds_camera_once_per_st
     env.step(np.array([0.0, 0.5]))
     assert env.vlm_frame()[0, 0, 0] == world.frame % 256 and world.calls == 2
     env.close()
+
+
+def test_collision_events_one_per_partner_road_left_out_static_only_after_settling():
+    from vlmrl.carla.sensors import Contact, collision_events
+
+    contacts = [
+        Contact(100, 0, "static.road", 5.0),  # the road surface: never
+        Contact(101, 0, "static.terrain", 80.0),  # the spawn's drop: frame <= 104
+        Contact(103, 57, "vehicle.audi.tt", 900.0),  # a vehicle counts at once
+        Contact(103, 57, "vehicle.audi.tt", 300.0),  # same partner: one event
+        Contact(105, 0, "static.pole", 400.0),
+        Contact(106, 0, "static.building", 100.0),  # all static partners are one (-1)
+        Contact(106, 58, "vehicle.tesla.model3", 50.0),
+    ]
+    events = collision_events(contacts, 21.6, settled_after_frame=104)
+    assert [(e.actor_id, e.other_id, e.other_kind) for e in events] == [
+        (0, 57, CollisionKind.VEHICLE),
+        (0, -1, CollisionKind.STATIC),
+        (0, 58, CollisionKind.VEHICLE),
+    ]
+    assert all(e.speed_kmh == 21.6 for e in events)
+    assert collision_events(contacts[:2], 1.0, settled_after_frame=104) == []

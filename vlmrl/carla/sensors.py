@@ -15,8 +15,12 @@ import numpy as np
 
 from vlmrl.carla.errors import SensorTimeout
 from vlmrl.core.state import CollisionKind
+from vlmrl.core.world import EGO_ID, CollisionEvent
 
 IGNORED_COLLISION_TYPES = ("static.road",)  # the wheels' contact with the road surface (e.g. after a spawn)
+SETTLE_FRAMES = (
+    8  # after a spawn 0.5 m above the road, static contacts this many frames (0.53 s) are the drop
+)
 
 
 @dataclass(frozen=True)
@@ -37,6 +41,24 @@ def collision_kind(other_type: str) -> CollisionKind:
     if other_type.startswith("vehicle."):
         return CollisionKind.VEHICLE
     return CollisionKind.STATIC
+
+
+def collision_events(
+    contacts: list[Contact], speed_kmh: float, settled_after_frame: int
+) -> list[CollisionEvent]:
+    """One CollisionEvent per partner (vehicles by id, everything static as -1) from a tick's contacts:
+    the road surface never counts, other static contacts only after `settled_after_frame` (a spawned car
+    drops onto generated road meshes whose type CARLA may not name `static.road`); vehicles always count."""
+    events: dict[int, CollisionEvent] = {}
+    for contact in contacts:
+        kind = collision_kind(contact.other_type)
+        if kind == CollisionKind.NONE or (
+            kind == CollisionKind.STATIC and contact.frame <= settled_after_frame
+        ):
+            continue
+        other = contact.other_id if kind == CollisionKind.VEHICLE else -1
+        events.setdefault(other, CollisionEvent(EGO_ID, other, int(kind), speed_kmh))
+    return list(events.values())
 
 
 class ContactLog:

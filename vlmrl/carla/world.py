@@ -30,9 +30,10 @@ from vlmrl.carla.client import carla_module, connect, port_open
 from vlmrl.carla.frames import box_centres, origin_for_centre, planar, pose_of, speed_ms, transform_at
 from vlmrl.carla.maps import SPAWN_LIFT_M, graph_of, level_name, on_road, spawn_heights
 from vlmrl.carla.sensors import (
+    SETTLE_FRAMES,
     ContactLog,
     FrameSlot,
-    collision_kind,
+    collision_events,
     on_collision,
     on_image,
     on_lane_invasion,
@@ -41,8 +42,7 @@ from vlmrl.carla.server import CarlaServer, carla_root, is_local
 from vlmrl.config import CarlaConfig
 from vlmrl.core.errors import UserError, WorldConnectionLost
 from vlmrl.core.graph import LaneGraph
-from vlmrl.core.state import CollisionKind
-from vlmrl.core.world import EGO_ID, CollisionEvent, EgoParams, VehicleControl, WorldSnapshot
+from vlmrl.core.world import CollisionEvent, EgoParams, VehicleControl, WorldSnapshot
 from vlmrl.maps.source import MapSource, resolve_map
 
 DT = 1.0 / 15.0
@@ -160,6 +160,7 @@ class CarlaWorld:
         self._ego_offset = np.zeros(2)
         self._ego_extent = np.array([self.ego_params.half_length_m, self.ego_params.half_width_m])
         self._vehicles: dict[int, _Vehicle] = {}
+        self._settled_after_frame = 0  # static contacts up to this server frame are the spawn's drop
         self._closed = False
         try:
             self._start()
@@ -478,6 +479,7 @@ class CarlaWorld:
         self._ego_velocity, self._ego_speed = np.zeros(2), 0.0
         self._spawn_background(len(nearby), self.rng, centre)
         self._collisions.take(self.server_frame)  # contacts from before the teleport are not this episode's
+        self._settled_after_frame = self.server_frame + SETTLE_FRAMES
         return self._snapshot([], self._off_road())
 
     def _spawn_ego(self, x: float, y: float, yaw_deg: float) -> None:
@@ -574,16 +576,9 @@ class CarlaWorld:
         return box_centres(np.array([[x, y]]), np.array([yaw_rad]), offset.reshape(1, 2))[0]
 
     def _ego_collisions(self) -> list[CollisionEvent]:
-        """One event per partner from this tick's contacts, the road surface left out."""
-        events: dict[int, CollisionEvent] = {}
-        speed_kmh = 3.6 * self._ego_speed
-        for contact in self._collisions.take(self.server_frame):
-            kind = collision_kind(contact.other_type)
-            if kind == CollisionKind.NONE:
-                continue
-            other = contact.other_id if kind == CollisionKind.VEHICLE else -1
-            events.setdefault(other, CollisionEvent(EGO_ID, other, int(kind), speed_kmh))
-        return list(events.values())
+        """This tick's ego collision events (static contacts while a fresh spawn settles left out)."""
+        contacts = self._collisions.take(self.server_frame)
+        return collision_events(contacts, 3.6 * self._ego_speed, self._settled_after_frame)
 
     # ---------------------------------------------------------------------------------- snapshot
 

@@ -298,7 +298,8 @@ class CarlaWorld:
             for kind in ("sensor.other.collision", "sensor.other.lane_invasion", "sensor.camera.rgb")
         }
         self._lights = self._match_lights(world)
-        world.tick(max(self.config.timeout_s, LOAD_TIMEOUT_S))  # the first synchronous frame of a fresh town
+        # The first synchronous frame of a fresh town; frame numbers start over on a restarted server.
+        self.server_frame = int(world.tick(max(self.config.timeout_s, LOAD_TIMEOUT_S)))
 
     def _load_world(self) -> Any:
         """The requested CARLA level, or our OpenDRIVE generated as a world."""

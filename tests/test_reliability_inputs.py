@@ -64,6 +64,8 @@ DIR_OUTPUTS = [
     ["vlm", "train-sandbox", "--steps", "1", "--out", "OUT"],
     ["eval", "--policy", "autopilot", "--traffic", "empty", "--only-routes", "0", "--out", "OUT"],
     ["experiment", "main", "--steps", "10", "--dry-run", "--out", "OUT"],
+    ["train", "--config", "chen_sac", "--steps", "10", "--run-dir", "OUT"],
+    ["bench", "learn", "--config", "chen_sac", "--minutes", "1", "--run-dir", "OUT"],
 ]
 FILE_OUTPUTS = [
     (["maps", "render", "grid_small", "-o", "OUT"], ".png"),

@@ -157,6 +157,7 @@ BAD_VALUES = [
     (["vlm", "score", "WORK/frame.png", "--neg", "   "], "--neg is empty"),
     (["vlm", "score", "WORK/frame.png", "--theta-min=-inf"], "must be finite numbers"),
     (["drive", "--map", "grid_small", "--start", "3", "--goal", "3"], "give two different points"),
+    (["drive", "--map", ""], "no map given"),
     (["drive", "--map", "grid_small", "--seed", "-1"], "--seed -1: a seed is a whole number from 0"),
     (["bench", "maps", "--map", "grid_small", "--seed", "-5"], "--seed -5"),
     (["train", "--seed", "-1", "--run-dir", "WORK/run"], "--seed -1"),

@@ -52,7 +52,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def check_args(args: argparse.Namespace) -> None:
-    """One-line errors for names and numbers argparse cannot check by itself."""
+    """One-line errors for names and numbers argparse cannot check by itself (the map is found, too)."""
+    from vlmrl.maps.source import resolve_map
+
+    resolve_map(args.map)
     if args.policy not in POLICIES:
         raise UserError(f"unknown policy {args.policy!r}: use one of {', '.join(POLICIES)}")
     if args.traffic not in TRAFFIC:

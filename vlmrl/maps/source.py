@@ -56,6 +56,9 @@ def shipped_towns() -> list[str]:
 def resolve_map(name_or_path: str | Path) -> MapSource:
     """A shipped town name or a path to an .xodr file -> its source bytes."""
     arg = str(name_or_path)
+    if not arg.strip():
+        towns = ", ".join(shipped_towns()) or "none shipped"
+        raise UserError(f"no map given: name a shipped town ({towns}) or a path to an OpenDRIVE .xodr file")
     path = Path(arg).expanduser()
     looks_like_path = isinstance(name_or_path, Path) or path.suffix != "" or "/" in arg or "\\" in arg
     shipped = TOWNS_DIR / f"{arg}.xodr"

@@ -88,9 +88,9 @@ def test_check_world_probes_every_envs_port(closed_port):
 
 def test_a_missing_client_library_is_one_line_with_the_install_command(monkeypatch):
     monkeypatch.setitem(sys.modules, "carla", None)  # what `import carla` sees without the package
-    with pytest.raises(UserError, match=r"pip install 'vlmrl\[carla\]'"):
+    with pytest.raises(UserError, match=r"pip install carla==0\.9\.16"):
         carla_module()
-    assert "vlmrl[carla]" in probe("127.0.0.1", 1)["detail"]
+    assert "pip install carla" in probe("127.0.0.1", 1)["detail"]
 
 
 def test_ports_per_env():

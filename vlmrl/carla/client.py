@@ -13,7 +13,7 @@ from typing import Any
 
 from vlmrl.core.errors import UserError
 
-INSTALL_HINT = "pip install 'vlmrl[carla]'"
+INSTALL_HINT = "pip install carla==0.9.16 (a core dependency of vlmrl: reinstall vlmrl)"
 PROBE_TIMEOUT_S = 2.0  # one version query while waiting for a starting server
 
 

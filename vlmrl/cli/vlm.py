@@ -72,7 +72,7 @@ def run_score(args: argparse.Namespace) -> int:
 
     for flag, goal in (("--pos", args.pos), ("--neg", args.neg)):
         if not goal.strip():
-            raise UserError(f'{flag} is empty: give a language goal, e.g. {flag} "a clear road"')
+            raise UserError(f"{flag} is empty: give the language goal as a sentence")
     if not 0.0 <= args.alpha <= 1.0:
         raise UserError(f"--alpha {args.alpha}: must lie in [0, 1]")
     if not (math.isfinite(args.theta_min) and math.isfinite(args.theta_max)):

@@ -428,13 +428,14 @@ def generate_towns(out_dir: Path, names: Iterable[str] | None = None, force: boo
     out_dir = Path(out_dir)
     check_output_dir(out_dir, "--out")
     files = {out_dir / f"{name}.xodr": town_xodr(name) for name in chosen}
-    if not force:
-        for path, data in files.items():
-            if path.exists() and (not path.is_file() or path.read_bytes() != data):
-                raise UserError(
-                    f"{path} exists and is not this version of the town: pass --force to overwrite it, "
-                    "or choose another --out"
-                )
+    for path, data in files.items():
+        if path.is_dir():
+            raise UserError(f"{path} is a folder: move it away, or choose another --out")
+        if not force and path.exists() and path.read_bytes() != data:
+            raise UserError(
+                f"{path} exists and differs from the generated town: pass --force to overwrite it, "
+                "or choose another --out"
+            )
     out_dir.mkdir(parents=True, exist_ok=True)
     for path, data in files.items():
         path.write_bytes(data)

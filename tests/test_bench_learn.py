@@ -23,7 +23,8 @@ TINY = [
     ("argv", "expected"),
     [
         (["--minutes", "1", "--eval-every-minutes", "2"], "budget is too short to evaluate"),
-        (["--minutes", "0"], "positive number of minutes"),
+        (["--minutes", "0"], "positive, finite number of minutes"),
+        (["--cpu-minutes", "inf"], "positive, finite number of minutes"),
         (["--minutes", "1", "--config", "no_such_config"], "no_such_config"),
         (["--minutes", "1", "--vs", "no_such_config"], "no_such_config"),
         (["--minutes", "1", "--map", "no_such_town"], "no_such_town"),

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -70,8 +71,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from vlmrl.core.errors import UserError
 
     budget = args.minutes if args.minutes is not None else args.cpu_minutes
-    if budget is None or not budget > 0:
-        raise UserError(f"the budget must be a positive number of minutes, got {budget}")
+    if budget is None or not 0 < budget < math.inf:
+        raise UserError(f"the budget must be a positive, finite number of minutes, got {budget}")
     every = args.eval_every_minutes if args.eval_every_minutes is not None else budget / 6.0
     if not 0 < every <= budget:
         raise UserError(

@@ -133,7 +133,7 @@ def test_cpu_profile_changes_are_applied_and_recorded():
         (["--set", "reward.method=nope", "--run-dir", "RUN"], "unknown reward method 'nope'"),
         (
             ["--config", "chen_sac", "--set", "env.world=carla", "--set", "carla.port=9", "--run-dir", "RUN"],
-            "is not built yet",
+            "no CARLA server answers at 127.0.0.1:9",
         ),
         (["--config", "vlm_rl_clip_bigg", "--run-dir", "RUN"], "ViT-bigG-14"),
         (["--config", "chen_sac", "--set", "env.map=no_such_town", "--run-dir", "RUN"], "no_such_town"),

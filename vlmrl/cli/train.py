@@ -39,8 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Resolve the config, check everything, train, print the closing summary."""
-    from vlmrl.core.errors import UserError
+    """Resolve the config, check everything, train, print the closing summary; the exit code (130 or 143
+    after SIGINT or SIGTERM, 3 when a world lost its server)."""
+    from vlmrl.core.errors import UserError, WorldConnectionLost
 
     if args.list:
         print_config_list()
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
-    from vlmrl.rl.checkpoints import check_resume
+    from vlmrl.rl.checkpoints import check_resume, last_model
     from vlmrl.rl.training import Trainer, check_run_dir, default_run_dir, resolve_config
 
     resume = None
@@ -87,19 +88,22 @@ def run(args: argparse.Namespace) -> int:
         validate = validator(config)
     trainer = Trainer(config, run_dir, resume=resume, show_progress=not args.no_progress, validator=validate)
     where = f"resuming at step {resume.steps}" if resume is not None else "from the start"
-    print(
+    header = (
         f"vlmrl train: {config.name} ({config.algo.name.upper()}, reward {config.reward.method}, "
-        f"profile {config.profile.name}) {where} -> {run_dir}",
-        file=sys.stderr,
+        f"profile {config.profile.name}) {where} -> {run_dir}"
     )
     try:
-        summary = trainer.run()
+        summary = trainer.run(on_ready=lambda: print(header, file=sys.stderr, flush=True))
+    except WorldConnectionLost as exc:  # checkpointed by the trainer
+        print(f"vlmrl: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     except KeyboardInterrupt:  # a second stop signal: no new checkpoint
-        print(
-            f"vlmrl train: stopped at once; its last checkpoint (if any) is kept: "
-            f"continue with: vlmrl train --run-dir {run_dir} --resume",
-            file=sys.stderr,
+        kept = (
+            f"its last checkpoint is kept: continue with: vlmrl train --run-dir {run_dir} --resume"
+            if last_model(run_dir) is not None
+            else "nothing was saved"
         )
+        print(f"vlmrl train: stopped at once; {kept}", file=sys.stderr)
         return 128 + (trainer.stop_signal or signal.SIGINT)
     if not all(math.isnan(v) for v in summary.metrics.values()):
         metrics = " ".join(f"{k}={v:.3g}" for k, v in summary.metrics.items())

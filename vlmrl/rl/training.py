@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from vlmrl.config import ExperimentConfig, dump_config, load_config
-from vlmrl.core.errors import UserError
+from vlmrl.core.errors import UserError, WorldConnectionLost
 from vlmrl.rl.checkpoints import (
     BEST_DIR,
     CHECKPOINTS_DIR,
@@ -69,6 +69,7 @@ VALIDATION_FILE = "validation.csv"
 VALIDATION_COLUMNS = ("step", "minutes", "cpu_minutes", "gradient_steps", "SR", "RC", "CR", "CS", "AS", "DS")
 BEST_RULE = "highest validation SR, then highest RC, then lowest CR; a tie keeps the earlier checkpoint"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+STAGED_MODEL = "model_{step}_steps.zip.tmp"  # a periodic checkpoint while it is written (hidden: a dot first)
 
 # validate(model, checkpoint zip) -> the summary of its episodes on the validation routes (SR, RC, CR, ...)
 Validator = Callable[[Any, Path], dict[str, float]]
@@ -240,14 +241,17 @@ class Trainer:
         self._fresh_dir: tuple[Path | None, frozenset[Path]] | None = None  # what a fresh start found
         self.method, self.encoder = check_runnable(config)
 
-    def run(self) -> TrainingSummary:
+    def run(self, on_ready: Callable[[], None] | None = None) -> TrainingSummary:
         """Train to `train.total_steps` (or a time budget, SIGINT or SIGTERM), checkpointing as configured;
-        the run's summary. Nothing is written before the session is built (on --resume: loaded)."""
+        the run's summary. Nothing is written before the session is built (on --resume: loaded), which is
+        when `on_ready()` is called."""
         import torch
 
         torch.set_num_threads(self.config.train.torch_threads)
         with self._stop_signals():
             session = self._build_session(resolve_device(self.config.train.device))
+            if on_ready is not None:
+                on_ready()
             logger = None
             try:
                 self._prepare_run_dir()
@@ -304,11 +308,18 @@ class Trainer:
 
             trim_csv(self.run_dir / "progress.csv", STEP_COLUMN, self.resume.steps)
             trim_csv(self.run_dir / VALIDATION_FILE, "step", self.resume.steps)
+            for half_written in (self._last_dir().with_name(f"{LAST_DIR}.tmp"), *self._staged_models()):
+                _remove(half_written)
         path, text = self.run_dir / CONFIG_FILE, dump_config(self.config)
         if not path.is_file() or path.read_text() != text:
             staging = path.with_name(f".{CONFIG_FILE}.{os.getpid()}.tmp")
             staging.write_text(text)
             os.replace(staging, path)
+
+    def _staged_models(self) -> list[Path]:
+        """Periodic checkpoints a crash left half-written (`.model_N_steps.zip.tmp`)."""
+        assert self.run_dir is not None
+        return sorted((self.run_dir / CHECKPOINTS_DIR).glob(f".{STAGED_MODEL.format(step='*')}"))
 
     def _remove_failed_start(self) -> None:
         """After a fresh start failed before its first checkpoint: remove what it created, nothing else."""
@@ -316,15 +327,11 @@ class Trainer:
             return
         created, found = self._fresh_dir
         if created is not None:
-            shutil.rmtree(created, ignore_errors=True)
+            _remove(created)
             return
         for entry in self.run_dir.iterdir():
-            if entry in found:
-                continue
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry)
-            else:
-                entry.unlink()
+            if entry not in found:
+                _remove(entry)
 
     def _build_session(self, device: str) -> _Session:
         """Env, labeller, episode tracker, clock and model: fresh, or restored from `last/` on --resume;
@@ -395,7 +402,7 @@ class Trainer:
             assert self.run_dir is not None
             (self.run_dir / CHECKPOINTS_DIR).mkdir(exist_ok=True)
             path = self.run_dir / CHECKPOINTS_DIR / f"model_{step}_steps.zip"
-            staging = path.with_name(f".{path.name}.tmp")
+            staging = path.with_name(f".{STAGED_MODEL.format(step=step)}")
             session.model.save(staging)
             os.replace(staging, path)
             if validate_every and step >= next_validation:
@@ -436,15 +443,21 @@ class Trainer:
 
     def _learn(self, session: _Session, callback: TrainingCallback) -> tuple[float, dict[str, float]]:
         """SB3's learn() to the run's total steps, a time budget or a stop signal, then the last checkpoint
-        (the periodic one too when it falls due on the last step); (wall seconds, steady-state rates)."""
+        (the periodic one too when it falls due on the last step); (wall seconds, steady-state rates).
+        A world that lost its server (WorldConnectionLost) is checkpointed too, then re-raised."""
         model = session.model
         started = time.perf_counter()
-        model.learn(
-            total_timesteps=max(self.config.train.total_steps - model.num_timesteps, 0),
-            callback=callback,
-            log_interval=None,
-            reset_num_timesteps=self.resume is None,
-        )
+        try:
+            model.learn(
+                total_timesteps=max(self.config.train.total_steps - model.num_timesteps, 0),
+                callback=callback,
+                log_interval=None,
+                reset_num_timesteps=self.resume is None,
+            )
+        except WorldConnectionLost:
+            if self.checkpoints:  # SB3 never counted the step whose env.step raised: all else agrees
+                self._save_last(session)
+            raise
         session.labeller.flush()
         wall = time.perf_counter() - started
         window = callback.window_rates()
@@ -537,3 +550,11 @@ class Trainer:
         document = trainer_document(tracker.state_dict(), clock.minutes(), clock.cpu_minutes())
         (staging / TRAINER_FILE).write_text(json.dumps(document))
         replace_folder(staging, last)
+
+
+def _remove(path: Path) -> None:
+    """Delete a file or a folder tree, if it is there."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path)
+    elif path.exists() or path.is_symlink():
+        path.unlink()

@@ -295,6 +295,7 @@ def kill_and_resume(tmp_path: Path, kills: int, seed: int) -> None:
     """Train, SIGKILL at a random moment, resume, `kills` times; then finish in this process and check
     the run: every env step of its model in its replay buffer, progress.csv without a step twice, every
     checkpoint loadable, nothing half-written left behind."""
+    print(f"kill moments drawn with seed {seed}")  # shown when the test fails, to replay it
     rng = random.Random(seed)
     run_dir, log = tmp_path / "run", tmp_path / "train.log"
     sets = [*TINY_SAC, "train.checkpoint_every=40", "train.log_every=20"]

@@ -47,6 +47,39 @@ def test_bad_config_is_one_line_naming_file_and_key(tmp_path, text, overrides, e
     assert expected in message and str(path) in message and "\n" not in message
 
 
+@pytest.mark.parametrize(("buffer_size", "n_envs"), [(3000, 1), (10, 2), (11, 3)])
+def test_labeller_queue_is_refused_where_sacs_replay_buffer_would_refuse_it(buffer_size, n_envs):
+    """The longest queue the config accepts is the longest the built buffer accepts; PPO has no buffer."""
+    from vlmrl.envs.spaces import action_space, observation_space
+    from vlmrl.rewards import create_reward_method
+    from vlmrl.rl.buffers import LabelledReplayBuffer
+    from vlmrl.rl.labeller import RewardLabeller
+
+    buffer = LabelledReplayBuffer(
+        buffer_size, observation_space((2, 8, 8), 15), action_space(), device="cpu", n_envs=n_envs
+    )
+
+    def attaches(queue: int) -> bool:
+        labeller = RewardLabeller(create_reward_method("reward_fn5"), capacity=queue)
+        try:
+            buffer.attach(labeller)
+            return True
+        except ValueError:
+            return False
+        finally:
+            labeller.close()
+
+    longest = next(queue for queue in range(buffer_size, 0, -1) if attaches(queue))
+    sets = [f"algo.sac.buffer_size={buffer_size}", f"train.n_envs={n_envs}"]
+    assert load_config(None, [*sets, f"train.labeller_queue={longest}"]).train.labeller_queue == longest
+    too_long = [*sets, f"train.labeller_queue={longest + 1}"]
+    with pytest.raises(
+        UserError, match=rf"train.labeller_queue \({longest + 1}\) must be below {longest + 1}"
+    ):
+        load_config(None, too_long)
+    assert load_config(None, [*too_long, "algo.name=ppo"]).algo.name == "ppo"
+
+
 def test_missing_file_and_unknown_name():
     with pytest.raises(UserError, match="not found"):
         load_config("no/such/file.yaml")

@@ -1,8 +1,9 @@
 """`vlmrl experiment` end to end with the hidden `_smoke` suite (tiny Chen-SAC runs, one short test route):
 --dry-run prints the grid and writes nothing; a 2-run suite that is interrupted mid-training resumes that
 run from its checkpoint, finishes both with eval.json, then skips everything; a run without eval.json is
-only evaluated; a wall-clock budget is the trainer's own, counted across resumes from the clock its checkpoint saves;
-bad input is one line, exit 2, nothing written; the same grid runs as Ray tasks (slow)."""
+only evaluated; SIGTERM stops a suite as Ctrl-C does, with exit 143; a wall-clock budget is the trainer's
+own, counted across resumes from the clock its checkpoint saves; bad input is one line, exit 2, nothing
+written; the same grid runs as Ray tasks (slow)."""
 
 from __future__ import annotations
 
@@ -169,6 +170,28 @@ def test_interrupted_suite_resumes_its_run_then_skips_finished_runs(tmp_path, ca
     assert main(["experiment", *argv]) == 0  # trained, no eval.json: evaluated only
     assert attempts(out, second) == ["train:finished", "eval:finished", "eval:finished"]
     assert (out / second / "eval" / "eval.json").is_file()
+
+
+def test_a_suite_stopped_by_sigterm_checkpoints_its_run_and_exits_143(tmp_path):
+    """SIGTERM (a scheduler's preemption) stops the suite as Ctrl-C does, with the shell's code for it."""
+    out, log = tmp_path / "smoke", tmp_path / "suite.log"
+    run = "chen_sac-s120"
+    with log.open("w") as handle:
+        process = subprocess.Popen(
+            [sys.executable, "-m", "vlmrl", "experiment", "_smoke", "--seeds", "1", "--out", str(out)],
+            stdout=handle,
+            stderr=subprocess.STDOUT,
+            env=os.environ | {"PYTHONUNBUFFERED": "1"},
+        )
+    train_log = out / "logs" / f"{run}.train.log"
+    deadline = time.monotonic() + 120
+    while not (train_log.is_file() and "vlmrl train: chen_sac" in train_log.read_text()):
+        assert process.poll() is None and time.monotonic() < deadline, log.read_text()
+        time.sleep(0.1)
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=60) == 143, log.read_text()
+    assert json.loads((out / "suite.json").read_text())["state"] == "interrupted"
+    assert attempts(out, run) == ["train:stopped"] and (out / run / "last" / "model.zip").is_file()
 
 
 def test_wall_clock_budget_is_the_trainers_and_counts_across_resumes(tmp_path, capsys):

@@ -170,6 +170,10 @@ BAD_VALUES = [
     (["train", "--set", "train.device=gpu", "--run-dir", "WORK/run"], "must be auto, cpu"),
     (["train", "--set", "algo.sac.ent_coef=-0.1", "--run-dir", "WORK/run"], "algo.sac.ent_coef"),
     (["train", "--set", "algo.cnn_channels=[8,16]", "--run-dir", "WORK/run"], "algo.cnn_channels"),
+    (
+        ["train", "--set", "train.labeller_queue=100000", "--run-dir", "WORK/run"],
+        "train.labeller_queue (100000)",
+    ),
     (["vlm", "train-sandbox", "--minutes", "nan", "--out", "WORK/m"], "positive finite number"),
     (["vlm", "train-sandbox", "--towns", "grid_small,,multilane", "--out", "WORK/m"], "empty name"),
 ]

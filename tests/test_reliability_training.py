@@ -79,8 +79,10 @@ def logged_steps(run_dir: Path) -> list[int]:
         return [int(float(row["time/total_timesteps"])) for row in csv.DictReader(handle)]
 
 
-def buffer_rows(run_dir: Path) -> int:
-    return json.loads((run_dir / "last" / "replay_buffer" / "buffer.json").read_text())["rows_added"]
+def buffered_steps(run_dir: Path) -> int:
+    """Env steps in the last checkpoint's replay buffer: each row holds one transition per env."""
+    meta = json.loads((run_dir / "last" / "replay_buffer" / "buffer.json").read_text())
+    return meta["rows_added"] * meta["n_envs"]
 
 
 def one_error_line(err: str) -> str:
@@ -233,13 +235,16 @@ def test_a_start_killed_before_its_first_checkpoint_is_named_as_such(tmp_path, c
     assert "killed before its first checkpoint" in line and "delete it" in line, line
 
 
-def start_training(argv: list[str], log: Path) -> subprocess.Popen:
+def start_training(argv: list[str], log: Path, new_session: bool = False) -> subprocess.Popen:
+    """`python -m vlmrl ARGV` with its output appended to `log`; `new_session`: in a process group of its
+    own, as a batch scheduler starts it."""
     with open(log, "a") as handle:
         return subprocess.Popen(
             [sys.executable, "-m", "vlmrl", *argv],
             stdout=handle,
             stderr=subprocess.STDOUT,
             env=os.environ | {"PYTHONUNBUFFERED": "1", "OMP_NUM_THREADS": "1"},
+            start_new_session=new_session,
         )
 
 
@@ -265,14 +270,36 @@ def test_sigterm_checkpoints_exits_143_and_the_run_resumes(tmp_path, capsys):
         and "Traceback" not in output
     )
     steps = model_steps(run_dir / "last" / "model.zip")
-    assert 150 <= steps < 100_000 and buffer_rows(run_dir) == steps
+    assert 150 <= steps < 100_000 and buffered_steps(run_dir) == steps
 
     assert main(resume_argv(run_dir, steps + 60)) == 0
     capsys.readouterr()
     resumed = model_steps(run_dir / "last" / "model.zip")
-    assert resumed >= steps + 60 and buffer_rows(run_dir) == resumed
+    assert resumed >= steps + 60 and buffered_steps(run_dir) == resumed
     logged = logged_steps(run_dir)
     assert logged == sorted(set(logged)) and logged[-1] == resumed
+
+
+def test_sigterm_to_the_process_group_of_a_2_env_run_checkpoints_and_exits_143(tmp_path):
+    """Slurm and Kubernetes signal the whole process group: the env workers outlive the signal, so the
+    training process can still step them to its checkpoint."""
+    run_dir, log = tmp_path / "run", tmp_path / "train.log"
+    sets = [*TINY_SAC, "train.checkpoint_every=100000", "train.n_envs=2"]
+    process = start_training(train_argv(run_dir, 100_000, sets), log, new_session=True)
+    try:
+        wait_for(
+            lambda: (run_dir / "progress.csv").is_file() and len(logged_steps(run_dir)) >= 3, process, log
+        )
+        os.killpg(process.pid, signal.SIGTERM)
+        assert process.wait(timeout=60) == 143, log.read_text()
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    output = log.read_text()
+    assert "SIGTERM: checkpoint saved" in output and "Traceback" not in output, output
+    steps = model_steps(run_dir / "last" / "model.zip")
+    assert 150 <= steps < 100_000 and buffered_steps(run_dir) == steps
 
 
 def test_stepping_an_env_whose_episode_ended_raises_until_reset():
@@ -312,7 +339,7 @@ def kill_and_resume(tmp_path: Path, kills: int, seed: int) -> None:
     at_kill = check_resume(run_dir).steps
     assert main(resume_argv(run_dir, at_kill + 50)) == 0
     final = model_steps(run_dir / "last" / "model.zip")
-    assert final >= at_kill + 50 and buffer_rows(run_dir) == final
+    assert final >= at_kill + 50 and buffered_steps(run_dir) == final
     logged = logged_steps(run_dir)
     assert logged == sorted(set(logged)) and logged[-1] == final, logged
     assert load_policy_model(run_dir / "last" / "model.zip", "sac").num_timesteps == final

@@ -21,6 +21,7 @@ from pydantic import (
     StringConstraints,
     ValidationError,
     field_validator,
+    model_validator,
 )
 
 from vlmrl.core.errors import UserError
@@ -303,6 +304,21 @@ class ExperimentConfig(Section):
     algo: AlgoConfig = Field(default_factory=AlgoConfig)
     train: TrainConfig = Field(default_factory=TrainConfig)
     profile: ProfileConfig = Field(default_factory=ProfileConfig)
+
+    @model_validator(mode="after")
+    def _labeller_queue_fits_the_replay_buffer(self) -> ExperimentConfig:
+        """SAC's replay buffer must hold every transition waiting for a reward plus one row (SB3 keeps
+        buffer_size // n_envs rows of n_envs); a longer queue would only fail once the run is built."""
+        if self.algo.name == "sac":
+            n_envs, queue = self.train.n_envs, self.train.labeller_queue
+            limit = (max(self.algo.sac.buffer_size // n_envs, 1) - 1) * n_envs
+            if queue >= limit:
+                raise ValueError(
+                    f"train.labeller_queue ({queue}) must be below {limit}, the replay buffer less one row "
+                    f"(algo.sac.buffer_size {self.algo.sac.buffer_size} over train.n_envs {n_envs}): "
+                    "lower the queue or raise algo.sac.buffer_size"
+                )
+        return self
 
 
 def resolve_config_path(name_or_path: str) -> Path:

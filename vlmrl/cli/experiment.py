@@ -88,15 +88,22 @@ def run(args: argparse.Namespace) -> int:
             workers = f"{jobs} at a time (--jobs)"
         print_plan(plan, statuses(plan), workers)
         return 0
-    previous = signal.signal(signal.SIGTERM, _terminate)
+    received: list[int] = []  # the stop signals, in order; the first sets the exit code (130 or 143)
+
+    def stop(signum: int, frame: object) -> None:
+        received.append(signum)
+        raise KeyboardInterrupt  # SIGINT and SIGTERM stop the suite alike: every run checkpoints first
+
+    previous = {signum: signal.signal(signum, stop) for signum in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return run_suite(plan, jobs=jobs, ray_address=args.ray)
+        rc = run_suite(plan, jobs=jobs, ray_address=args.ray)
+    except KeyboardInterrupt:  # stopped before any run began or after they all ended
+        print("vlmrl experiment: interrupted", file=sys.stderr)
+        rc = 130
     finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _terminate(signum, frame) -> None:
-    raise KeyboardInterrupt  # SIGTERM stops the suite like Ctrl-C: every run checkpoints first
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    return 128 + received[0] if rc == 130 and received else rc
 
 
 def print_suite_list() -> None:

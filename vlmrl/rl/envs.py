@@ -2,8 +2,9 @@
 
 `LabellingInputs` zeroes the env's reward (the labeller supplies the real one) and, for methods that
 need a VLM, adds the step's RGB frame to `info` so that it reaches the labeller from any process.
-More than one env runs in subprocesses (SB3's SubprocVecEnv); those ignore Ctrl-C, which the training
-process handles (checkpoint, then a clean shutdown).
+More than one env runs in subprocesses (SB3's SubprocVecEnv); those ignore SIGINT and SIGTERM (a Ctrl-C
+or a scheduler's stop reaches the whole process group), which the training process handles: it steps them
+to its checkpoint, then shuts them down.
 """
 
 from __future__ import annotations
@@ -63,7 +64,8 @@ class EnvFactory:
 
     def __call__(self) -> gym.Env:
         if self.in_subprocess:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(signum, signal.SIG_IGN)
             import cv2
 
             cv2.setNumThreads(1)

@@ -1,10 +1,10 @@
 """Reliability of training runs (issue 15, classes 4-6 and the fault-injection test), with real files and
 real processes: `--resume` on a damaged run folder is one line naming the file, exit 2, every file's
 checksum unchanged; `--resume` with nothing left to train is refused the same way; a failed start removes
-what it made and nothing else; SIGTERM checkpoints and exits 143 with every transition stored; a folder
-swap cut by a crash is undone; a DrivingEnv that has ended refuses to step; and a run killed with
-SIGKILL at random moments, resumed each time, ends with every env step in its replay buffer, no step
-twice in progress.csv and a loadable model."""
+what it made and nothing else; SIGTERM, to the process or to the process group of a 2-env run,
+checkpoints and exits 143 with every transition stored; a folder swap cut by a crash is undone; a
+DrivingEnv that has ended refuses to step; and a run killed with SIGKILL at random moments, resumed each
+time, ends with every env step in its replay buffer, no step twice in progress.csv and a loadable model."""
 
 from __future__ import annotations
 

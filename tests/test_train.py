@@ -231,3 +231,31 @@ def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_pa
     argv = ["eval", str(run_dir), "--checkpoint", "best", "--traffic", "regular", "--only-routes", "0"]
     assert main([*argv, "--out", str(out), "--no-progress"]) == 0
     assert json.loads((out / "eval.json").read_text())["summary"]
+
+
+def test_a_time_budget_ends_the_run_and_is_what_the_progress_bar_counts(tmp_path, capsys):
+    # n-step returns through the shared-encoder learner on the way: the real trainer, buffer and update
+    sets = [*SMALL_SAC, "algo.sac.learning_starts=20", "algo.sac.n_steps=3", "algo.sac.shared_encoder=true"]
+    sets.append("train.budget_minutes=0.1")
+    argv = ["train", "--config", "chen_sac", "--steps", "1000000", "--run-dir", str(tmp_path / "run")]
+    assert main([*argv, *(arg for item in sets for arg in ("--set", item))]) == 0
+    err = capsys.readouterr().err
+    assert "/0.1 min" in err and " steps " in err
+    trainer = json.loads((tmp_path / "run" / "last" / "trainer.json").read_text())
+    assert 0.1 <= trainer["clock"]["minutes"] < 0.5
+    assert saved_timesteps(tmp_path / "run" / "last" / "model.zip") > 40  # updates began at step 36
+
+
+def test_validation_counts_cpu_minutes_only_under_a_cpu_budget_alone():
+    from vlmrl.config import TrainConfig
+    from vlmrl.rl.training import TrainingClock, time_budgets, validation_clock
+
+    clock = TrainingClock(minutes=7.0, cpu_minutes=3.0)
+    for budgets, expected in (
+        ({"budget_cpu_minutes": 10}, 3.0),
+        ({"budget_minutes": 10}, 7.0),
+        ({"budget_minutes": 10, "budget_cpu_minutes": 10}, 7.0),
+        ({}, 7.0),
+    ):
+        train = TrainConfig.model_validate(budgets)
+        assert validation_clock(time_budgets(train, clock), clock)() == pytest.approx(expected, abs=0.01)

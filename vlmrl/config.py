@@ -273,7 +273,10 @@ class TrainConfig(Section):
     )
     validation_routes: int = Field(10, ge=1, description="how many of the map's validation routes to drive")
     validate_every_minutes: float | None = Field(
-        None, gt=0, description="also validate every this many minutes of training (validation excluded)"
+        None,
+        gt=0,
+        description="also validate every this many minutes of training (validation excluded; CPU minutes "
+        "when the only budget is budget_cpu_minutes)",
     )
     budget_minutes: float | None = Field(
         None, gt=0, description="stop with a checkpoint after this many wall-clock minutes of training"

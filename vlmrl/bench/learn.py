@@ -69,6 +69,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Train, validate and test one config (or two side by side); the JSON result."""
     from vlmrl.core.errors import UserError
+    from vlmrl.core.files import check_output_dir
 
     budget = args.minutes if args.minutes is not None else args.cpu_minutes
     if budget is None or not 0 < budget < math.inf:
@@ -82,6 +83,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if any(s < 0 for s in args.test_seeds):
         raise UserError(f"--test-seeds must be >= 0, got {args.test_seeds}")
     root = args.run_dir or Path("runs") / time.strftime("bench-learn-%Y%m%d-%H%M%S")
+    check_output_dir(root, "--run-dir")
     names = [args.config] if args.vs is None else [args.config, args.vs]
     if args.vs_sets and args.vs is None:
         raise UserError("--vs-set changes the --vs run: name it with --vs CONFIG")

@@ -5,12 +5,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from pathlib import Path
 from typing import NoReturn
 
 from vlmrl.config import MAX_SEED
 from vlmrl.core.errors import UserError
-from vlmrl.core.files import check_output_dir
 
 # Each module exposes `register(subparsers)`, adding its sub-command(s) with `set_defaults(func=...)`.
 # Imports inside those modules stay light so that `vlmrl --help` is fast; heavy imports live in `func`.
@@ -67,14 +65,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def check_common(args: argparse.Namespace) -> None:
     """The flags that mean the same in every command, checked here once before any command runs: a
-    `--seed` lies in 0..MAX_SEED (numpy rejects a negative one only deep inside the run) and a `--run-dir`
-    (train, bench learn) is a folder that can be created and written."""
+    `--seed` lies in 0..MAX_SEED (numpy rejects a negative one only deep inside the run)."""
     seed = getattr(args, "seed", None)
     if seed is not None and not 0 <= seed <= MAX_SEED:
         raise UserError(f"--seed {seed}: a seed is a whole number from 0 to {MAX_SEED}")
-    run_dir = getattr(args, "run_dir", None)
-    if run_dir is not None:
-        check_output_dir(Path(run_dir), "--run-dir")
 
 
 if __name__ == "__main__":

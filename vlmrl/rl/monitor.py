@@ -17,6 +17,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, cast
 
 import numpy as np
@@ -28,6 +29,22 @@ from vlmrl.rl.buffers import STATE_INFO_KEY
 from vlmrl.rl.labeller import RewardLabeller
 
 PROGRESS_INTERVAL_S = 0.5
+
+
+@dataclass(frozen=True)
+class TimeBudget:
+    """A training time budget: `limit` minutes on the clock `elapsed()` (wall or process CPU minutes of
+    training, validation left out); the progress bar counts it when it is the run's limit."""
+
+    limit: float
+    unit: str  # how the bar names the minutes: "min" or "CPU min"
+    elapsed: Callable[[], float]
+
+    def spent(self) -> bool:
+        """Whether the budget is used up."""
+        return self.elapsed() >= self.limit
+
+
 RATE_WINDOW_S = 30.0  # env steps/s shown and logged is over about this much wall time
 
 
@@ -84,13 +101,14 @@ class TrainingCallback(BaseCallback):
         save_checkpoint: Callable[[int, bool], None] | None,
         show_progress: bool = True,
         measure_from: int = 0,
-        budget_spent: Callable[[], bool] | None = None,
+        budgets: tuple[TimeBudget, ...] = (),
         validation_due: Callable[[], bool] | None = None,
     ) -> None:
         """`save_checkpoint(step, validate)` writes a checkpoint (every `checkpoint_every` steps, and with
-        `validate` whenever `validation_due()`); `budget_spent()` True ends the run."""
+        `validate` whenever `validation_due()`); the first of `budgets` spent ends the run, and the first
+        budget (not `total_steps`) is what the progress bar counts."""
         super().__init__()
-        self.budget_check = budget_spent
+        self.budgets = budgets
         self.validation_due = validation_due
         self.budget_spent = False
         self.measure_from = measure_from
@@ -120,14 +138,25 @@ class TrainingCallback(BaseCallback):
         if self.show_progress:
             from tqdm import tqdm
 
-            self.bar = tqdm(
-                total=self.total_steps,
-                initial=self.num_timesteps,
-                unit="step",
-                dynamic_ncols=True,
-                smoothing=0.05,
-                desc="train",
-            )
+            if self.budgets:  # a time budget ends the run, whatever total_steps says
+                budget = self.budgets[0]
+                self.bar = tqdm(
+                    total=budget.limit,
+                    initial=min(budget.elapsed(), budget.limit),
+                    unit=budget.unit,
+                    bar_format="{l_bar}{bar}| {n:.1f}/{total:g} {unit} [{elapsed}{postfix}]",
+                    dynamic_ncols=True,
+                    desc="train",
+                )
+            else:
+                self.bar = tqdm(
+                    total=self.total_steps,
+                    initial=self.num_timesteps,
+                    unit="step",
+                    dynamic_ncols=True,
+                    smoothing=0.05,
+                    desc="train",
+                )
             self.bar.set_postfix_str("starting")
             self.bar.refresh()
 
@@ -153,7 +182,7 @@ class TrainingCallback(BaseCallback):
         if self.num_timesteps >= self.next_log:
             self.next_log += self.log_every
             self.write_log_row()
-        if self.budget_check is not None and self.budget_check():
+        if any(budget.spent() for budget in self.budgets):
             self.budget_spent = True
         if self.bar is not None and now - self._last_draw >= PROGRESS_INTERVAL_S:
             self._last_draw = now
@@ -253,9 +282,15 @@ class TrainingCallback(BaseCallback):
         shown = " ".join(
             f"{k} {m[k]:.{d}f}" for k, d in (("AS", 1), ("RC", 2), ("CR", 2)) if not math.isnan(m[k])
         )
-        self.bar.n = min(self.num_timesteps, self.total_steps)
+        steps = ""
+        if self.budgets:
+            budget = self.budgets[0]
+            self.bar.n = min(budget.elapsed(), budget.limit)
+            steps = f"{self.num_timesteps} steps {self.env_steps_per_second():.0f}/s "
+        else:
+            self.bar.n = min(self.num_timesteps, self.total_steps)
         self.bar.set_postfix_str(
-            f"ep {self.tracker.episodes} {shown} lag {self.lag_steps():.0f}".replace("  ", " ")
+            f"{steps}ep {self.tracker.episodes} {shown} lag {self.lag_steps():.0f}".replace("  ", " ")
         )
 
     def write_log_row(self) -> None:

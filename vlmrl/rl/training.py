@@ -29,8 +29,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from vlmrl.config import ExperimentConfig, dump_config, load_config
+from vlmrl.config import ExperimentConfig, TrainConfig, dump_config, load_config
 from vlmrl.core.errors import UserError, WorldConnectionLost
+from vlmrl.core.files import check_output_dir
 from vlmrl.rl.checkpoints import (
     BEST_DIR,
     CHECKPOINTS_DIR,
@@ -53,7 +54,7 @@ if TYPE_CHECKING:
 
     from vlmrl.rl.algorithms import LabelledPPO, LabelledSAC
     from vlmrl.rl.labeller import RewardLabeller
-    from vlmrl.rl.monitor import EpisodeTracker, TrainingCallback
+    from vlmrl.rl.monitor import EpisodeTracker, TimeBudget, TrainingCallback
 
 __all__ = [
     "BEST_DIR",
@@ -139,8 +140,7 @@ def check_run_dir(run_dir: Path, resume: bool = False) -> None:
     if resume:
         check_resume(run_dir)
         return
-    if run_dir.exists() and not run_dir.is_dir():
-        raise UserError(f"run dir {run_dir} is a file: choose another --run-dir")
+    check_output_dir(run_dir, "--run-dir")  # also the default runs/... folder nobody named
     if not run_dir.exists() or not any(run_dir.iterdir()):
         return
     if (run_dir / CONFIG_FILE).is_file() and last_model(run_dir) is None:
@@ -160,7 +160,7 @@ def check_runnable(config: ExperimentConfig):
     from vlmrl.worlds import check_world
 
     method = reward_method_from_config(config)
-    check_world(config.env.world)
+    check_world(config.env.world, config.carla, config.train.n_envs)
     load_map(config.env.map)
     encoder = None
     if method.needs_vlm:
@@ -177,6 +177,27 @@ def resolve_device(name: str) -> str:
     if name == "auto":
         return "cuda" if torch.cuda.is_available() else "cpu"
     return name
+
+
+CPU_MINUTES = "CPU min"
+
+
+def time_budgets(train: TrainConfig, clock: TrainingClock) -> tuple[TimeBudget, ...]:
+    """The run's time budgets on its training clock: wall-clock minutes first, then CPU minutes."""
+    from vlmrl.rl.monitor import TimeBudget
+
+    budgets = []
+    if train.budget_minutes is not None:
+        budgets.append(TimeBudget(train.budget_minutes, "min", clock.minutes))
+    if train.budget_cpu_minutes is not None:
+        budgets.append(TimeBudget(train.budget_cpu_minutes, CPU_MINUTES, clock.cpu_minutes))
+    return tuple(budgets)
+
+
+def validation_clock(budgets: tuple[TimeBudget, ...], clock: TrainingClock) -> Callable[[], float]:
+    """The minutes `train.validate_every_minutes` counts: CPU minutes under a CPU-time budget alone (so a
+    loaded machine validates as often per unit of training as a quiet one), else wall-clock minutes."""
+    return clock.cpu_minutes if [b.unit for b in budgets] == [CPU_MINUTES] else clock.minutes
 
 
 class TrainingClock:
@@ -394,8 +415,10 @@ class Trainer:
         next_validation = (
             (session.model.num_timesteps // validate_every + 1) * validate_every if validate_every else 0
         )
+        budgets = time_budgets(train, clock)
+        cadence = validation_clock(budgets, clock)
         every_minutes = train.validate_every_minutes if self.validator is not None else None
-        next_minutes = (clock.minutes() // every_minutes + 1) * every_minutes if every_minutes else 0.0
+        next_minutes = (cadence() // every_minutes + 1) * every_minutes if every_minutes else 0.0
 
         def save_checkpoint(step: int, validate: bool) -> None:
             nonlocal next_validation
@@ -414,18 +437,11 @@ class Trainer:
 
         def validation_due() -> bool:
             nonlocal next_minutes
-            if clock.minutes() < next_minutes:
+            if cadence() < next_minutes:
                 return False
-            next_minutes = (clock.minutes() // every_minutes + 1) * every_minutes
+            next_minutes = (cadence() // every_minutes + 1) * every_minutes
             return True
 
-        def budget_spent() -> bool:
-            wall, cpu = train.budget_minutes, train.budget_cpu_minutes
-            return (wall is not None and clock.minutes() >= wall) or (
-                cpu is not None and clock.cpu_minutes() >= cpu
-            )
-
-        timed_budget = train.budget_minutes is not None or train.budget_cpu_minutes is not None
         callback = TrainingCallback(
             session.tracker,
             session.labeller,
@@ -435,7 +451,7 @@ class Trainer:
             save_checkpoint=save_checkpoint if self.checkpoints else None,
             show_progress=self.show_progress,
             measure_from=self.measure_from,
-            budget_spent=budget_spent if timed_budget else None,
+            budgets=budgets,
             validation_due=validation_due if every_minutes else None,
         )
         callback.stop_requested = self.stop_signal is not None

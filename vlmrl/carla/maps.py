@@ -7,7 +7,6 @@ evaluation routes, BEV and waypoints are the same code on both worlds.
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +14,7 @@ import numpy as np
 
 from vlmrl.carla.client import carla_module
 from vlmrl.core.graph import LaneGraph
-from vlmrl.maps.cache import cache_path, read_cached, write_cached
+from vlmrl.maps.load import graph_from_source
 from vlmrl.maps.source import MapSource
 
 SPAWN_LIFT_M = 0.5  # vehicles are spawned this far above the road surface (as CARLA's own spawn points)
@@ -30,26 +29,10 @@ def graph_of(
     cmap: Any, name: str | None = None, *, use_cache: bool = True, cache_dir: Path | None = None
 ) -> LaneGraph:
     """A carla.Map (from a server or built offline) compiled into our LaneGraph, cached by its OpenDRIVE's hash."""
-    from vlmrl.maps.compile import compile_lane_graph
-
     text = cmap.to_opendrive()
     shown = name or level_name(cmap.name)
     source = MapSource(name=shown, path=Path(f"<CARLA map {cmap.name}>"), data=text.encode("utf-8"))
-    path = cache_path(source.data, cache_dir)
-    if use_cache:
-        arrays = read_cached(path)
-        if arrays is not None:
-            try:
-                return LaneGraph.from_arrays(shown, arrays)
-            except KeyError:
-                pass
-    graph = compile_lane_graph(source)
-    if use_cache:
-        try:
-            write_cached(path, graph.arrays())
-        except OSError as exc:
-            warnings.warn(f"could not cache the compiled map in {path.parent}: {exc}", stacklevel=2)
-    return graph
+    return graph_from_source(source, use_cache=use_cache, cache_dir=cache_dir)
 
 
 def spawn_heights(cmap: Any, graph: LaneGraph) -> np.ndarray:

@@ -529,14 +529,7 @@ class CarlaWorld:
     # ---------------------------------------------------------------------------------- stepping
 
     def _apply_control(self, control: VehicleControl) -> None:
-        values = (control.steer, control.throttle, control.brake)
-        if not all(math.isfinite(v) for v in values):
-            raise ValueError(f"control must be finite, got {control}")
-        steer = min(1.0, max(-1.0, float(control.steer)))
-        smoothed = self.steer_smoothing * self.applied.steer + (1.0 - self.steer_smoothing) * steer
-        self.applied = VehicleControl(
-            smoothed, min(1.0, max(0.0, float(control.throttle))), min(1.0, max(0.0, float(control.brake)))
-        )
+        self.applied = control.applied_after(self.applied, self.steer_smoothing)
 
     def _tick(self) -> WorldSnapshot:
         carla = carla_module()

@@ -51,6 +51,19 @@ class VehicleControl:
     throttle: float = 0.0
     brake: float = 0.0
 
+    def applied_after(self, previous: VehicleControl, steer_smoothing: float) -> VehicleControl:
+        """What a world applies for this request: values clipped to their ranges and the steering through
+        the first-order filter `steer_smoothing` from `previous` (ValueError for a non-finite value)."""
+        values = (self.steer, self.throttle, self.brake)
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"control must be finite, got {self}")
+        steer = min(1.0, max(-1.0, float(self.steer)))
+        return VehicleControl(
+            steer_smoothing * previous.steer + (1.0 - steer_smoothing) * steer,
+            min(1.0, max(0.0, float(self.throttle))),
+            min(1.0, max(0.0, float(self.brake))),
+        )
+
 
 @dataclass
 class CollisionEvent:

@@ -57,8 +57,10 @@ class TrainSettings:
     towns: list[str]
     held_out: list[str] = field(default_factory=list)
     seed: int = 0
-    minutes: float = 40.0
-    steps: int | None = None  # a fixed step count (reproducible); else as many as fit in `minutes`
+    minutes: float = 40.0  # the time budget when `steps` is None
+    steps: int | None = (
+        None  # a fixed step count (reproducible, whatever the time); else as many as fit in `minutes`
+    )
     batch_size: int = 128
     lr: float = 1e-3
     projection_lr: float = 2e-4
@@ -201,7 +203,8 @@ def train_sandbox(
         ]
     )
     base_lrs = [group["lr"] for group in optimizer.param_groups]
-    deadline = started + settings.minutes * 60.0
+    # A fixed step count runs to the end however slow the machine is (the run must be repeatable).
+    deadline = math.inf if settings.steps else started + settings.minutes * 60.0
     total = settings.steps or 10**12
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

@@ -86,6 +86,21 @@ def test_check_world_probes_every_envs_port(closed_port):
         check_world("gazebo")
 
 
+def test_check_world_covers_the_validation_server_when_validation_is_on(closed_port):
+    from vlmrl.worlds import check_world, server_ports
+
+    config = CarlaConfig.model_validate({"port": closed_port, "timeout_s": 1.0, "launch": "never"})
+    assert server_ports(config, 2) == [closed_port, closed_port + 10]
+    assert server_ports(config, 2, validation=True) == [closed_port, closed_port + 10, closed_port + 20]
+    near_limit = CarlaConfig.model_validate({"port": 65535 - 6000 - 5, "timeout_s": 1.0, "launch": "never"})
+    with pytest.raises(
+        UserError, match=r"validation's CARLA server \(slot 1, after the training envs'\).*65535"
+    ):
+        check_world("carla", near_limit, n_envs=1, validation=True)  # refused before any connection
+    with pytest.raises(UserError, match=f"no CARLA server answers at 127.0.0.1:{65535 - 6000 - 5} "):
+        check_world("carla", near_limit, n_envs=1)  # without validation one server is enough
+
+
 def test_a_missing_client_library_is_one_line_with_the_install_command(monkeypatch):
     monkeypatch.setitem(sys.modules, "carla", None)  # what `import carla` sees without the package
     with pytest.raises(UserError, match=r"pip install carla==0\.9\.16"):

@@ -3,7 +3,7 @@
 `make_env` is the entry point of the gymnasium id `vlmrl/Driving-v0` (registered on `import vlmrl`):
 `gymnasium.make("vlmrl/Driving-v0", map="Town02.xodr", traffic="regular", eval_mode=False, seed=0)`.
 With `world="carla"`, `world_kwargs` may hold `carla` (a CarlaConfig: server, ports, frame source) and
-`rank` (which parallel env, for its ports).
+`rank` (which parallel env, for its ports); `validation_carla` is the server validation uses beside them.
 """
 
 from __future__ import annotations
@@ -22,9 +22,12 @@ from vlmrl.sim.world import SimWorld
 WORLDS = ("sim", "carla")
 
 
-def check_world(world: str, carla: CarlaConfig | None = None, n_envs: int = 1) -> None:
+def check_world(
+    world: str, carla: CarlaConfig | None = None, n_envs: int = 1, *, validation: bool = False
+) -> None:
     """UserError unless `world` names a world this installation can build; for CARLA with `carla` given,
-    also unless each env's server answers (or can be started), naming host, port and how to start CARLA."""
+    also unless each env's server answers (or can be started), naming host, port and how to start CARLA;
+    with `validation`, the validation server too (`validation_carla`: the slot after the n_envs envs')."""
     if world not in WORLDS:
         raise UserError(f"unknown world {world!r}: use one of {', '.join(WORLDS)}")
     if world == "carla":
@@ -32,26 +35,51 @@ def check_world(world: str, carla: CarlaConfig | None = None, n_envs: int = 1) -
 
         carla_module()
         if carla is not None:
-            check_carla_servers(carla, n_envs)
+            check_carla_servers(carla, n_envs, validation=validation)
 
 
-def check_carla_servers(carla: CarlaConfig, n_envs: int = 1) -> None:
-    """UserError unless a server answers on each env's port, or vlmrl may start one there (launch auto,
-    a local host and a CARLA root from carla.carla_root or $CARLA_ROOT)."""
+def check_carla_servers(carla: CarlaConfig, n_envs: int = 1, *, validation: bool = False) -> None:
+    """UserError unless a server answers on each env's port (and, with `validation`, on the validation
+    server's), or vlmrl may start one there (launch auto, a local host and a CARLA root from
+    carla.carla_root or $CARLA_ROOT). Every port is worked out before any is probed, so a config that
+    cannot work fails at once rather than after a connection timeout."""
     from vlmrl.carla.client import connect
     from vlmrl.carla.server import carla_root, find_launcher, is_local
 
+    ports = server_ports(carla, n_envs, validation=validation)
     root = carla_root(carla.carla_root)
-    can_launch = carla.launch == "auto" and root is not None and is_local(carla.host)
-    if can_launch:
-        assert root is not None
+    if carla.launch == "auto" and root is not None and is_local(carla.host):
         find_launcher(root)
-    for rank in range(n_envs):
-        port = carla.port_for(rank)
-        carla.tm_port_for(rank)
-        if can_launch:
-            continue
+        return
+    for port in ports:
         connect(carla.host, port, min(carla.timeout_s, 5.0))
+
+
+def server_ports(carla: CarlaConfig, n_envs: int, *, validation: bool = False) -> list[int]:
+    """The server port of each of `n_envs` training envs, then, with `validation`, the validation
+    server's; UserError for a port out of range (port_for checks the Traffic Manager's too)."""
+    ports = [carla.port_for(rank) for rank in range(n_envs)]
+    if validation:
+        ports.append(validation_carla(carla, n_envs).port)
+    return ports
+
+
+def validation_carla(carla: CarlaConfig, n_envs: int) -> CarlaConfig:
+    """The CARLA config validation runs on while training with `n_envs` envs: the next port slot after
+    theirs (`carla.port_for(n_envs)`, Traffic Manager likewise) as its only server. Never a training env's
+    server: a second client there would reload and reconfigure the world that env ticks."""
+    if carla.ports is not None and len(carla.ports) <= n_envs:
+        raise UserError(
+            f"carla.ports lists {len(carla.ports)} port(s) for {n_envs} env(s), but validation needs a CARLA "
+            "server of its own: add one more port (the last is validation's) or set train.validate_every=0"
+        )
+    try:
+        port = carla.port_for(n_envs)
+    except UserError as exc:
+        raise UserError(
+            f"validation's CARLA server (slot {n_envs}, after the training envs'): {exc}"
+        ) from None
+    return carla.model_copy(update={"port": port, "ports": None})
 
 
 class CameraFrameEnv(DrivingEnv):

@@ -45,7 +45,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="evaluate a checkpoint (or the autopilot / random actions) on the maps' fixed routes",
         description="Drive a map's 10 test (or validation) routes at each traffic density, over seeds; "
         "writes eval.json and timing.json into --out and prints SR, RC, CR, CS, AS, TD and a "
-        "leaderboard-style driving score (computed on the embedded simulator).",
+        "leaderboard-style driving score (on the embedded simulator, or on CARLA for a run trained there: "
+        "the run's carla.host and first server port).",
     )
     parser.add_argument(
         "target", nargs="?", metavar="RUN_DIR|CHECKPOINT", help="a run folder or a checkpoint .zip in one"
@@ -110,7 +111,7 @@ def traffic_list(values: list[str]) -> tuple[str, ...]:
 def run(args: argparse.Namespace) -> int:
     """Check every input, run the episodes, print the table and write eval.json."""
     check_args(args)
-    from vlmrl.eval.protocol import EvalSettings, PolicySpec
+    from vlmrl.eval.protocol import EvalSettings, PolicySpec, check_jobs
 
     checkpoint = None
     if args.target is not None:
@@ -120,10 +121,11 @@ def run(args: argparse.Namespace) -> int:
         policy = PolicySpec("checkpoint", str(checkpoint.model_path), checkpoint.config.algo.name)
         maps = tuple(args.maps or [checkpoint.config.env.map])
         world = checkpoint.config.env.world
+        carla = checkpoint.config.carla if world == "carla" else None  # the run's host and first server
     else:
         policy = PolicySpec(args.policy)
         maps = tuple(args.maps or [DEFAULT_MAP])
-        world = "sim"
+        world, carla = "sim", None
     settings = EvalSettings(
         maps=maps,
         traffic=traffic_list(args.traffic),
@@ -133,8 +135,10 @@ def run(args: argparse.Namespace) -> int:
         route_indices=tuple(args.only_routes) if args.only_routes is not None else None,
         max_steps=args.max_steps,
         world=world,
+        carla=carla,
     )
     settings.check()
+    check_jobs(args.jobs, world)
     if args.out is None:
         if checkpoint is None or not Path(args.target).is_dir():
             raise UserError("--out is required unless the target is a run folder (default RUN_DIR/eval)")
@@ -145,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     from vlmrl.eval.protocol import check_policy, evaluation_document, map_routes, plan_tasks, run_tasks
     from vlmrl.worlds import check_world
 
-    check_world(world)
+    check_world(world, carla)
     routes = map_routes(settings)
     model = check_policy(policy, settings)
     tasks = plan_tasks(settings, routes)
@@ -177,7 +181,8 @@ def run(args: argparse.Namespace) -> int:
         print_table(document["summary"], document["overall"])
         print(
             f"{timing['episodes']} episodes in {wall_s:.1f} s ({timing['episodes_per_s']} episodes/s, "
-            f"{args.jobs} job(s)); DS: leaderboard-1.0-style driving score on the embedded simulator"
+            f"{args.jobs} job(s)); DS: leaderboard-1.0-style driving score on "
+            + ("CARLA" if world == "carla" else "the embedded simulator")
         )
         print(f"wrote {out / EVAL_FILE}")
     return 0

@@ -8,6 +8,10 @@ farther than 30 m from its route (leaderboard 1.0's route deviation) or, if aske
 `max_steps`. Episodes are independent, so `jobs` worker processes give the same records as one, in
 the same order.
 
+On CARLA (`world: carla`) every env connects to the server `EvalSettings.carla` names (host, its first
+port and Traffic Manager port; CARLA's defaults when None), as a training env does with the run's config.
+One CARLA server holds one world, so CARLA evaluation runs in one process: `jobs` > 1 is refused there.
+
 Policies: the `autopilot` (the privileged reference driver), `random` (uniform actions from the
 episode's seed) and a trained SB3 `checkpoint` acting with `predict(obs, deterministic=True)`.
 `evaluation_document` turns the records into eval.json: records, per-route results, a summary per
@@ -28,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from vlmrl.config import CarlaConfig
 from vlmrl.core.errors import UserError
 from vlmrl.core.state import Termination
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
@@ -53,6 +58,11 @@ DENSITIES = tuple(TRAFFIC_DENSITIES)
 POLICIES = ("autopilot", "random", "checkpoint")
 # Leaderboard infractions the embedded simulator cannot produce or the env does not report.
 NOT_MEASURED = ("collisions_pedestrian", "red_light", "stop_infraction")
+# What eval.json says the driving score was computed on, per world.
+COMPUTED_ON = {
+    "sim": "the vlmrl embedded simulator (not CARLA): comparable in form, not in value",
+    "carla": "a CARLA server, with vlmrl's routes and infraction rules (not the CARLA leaderboard's scenarios)",
+}
 VERSIONED_PACKAGES = ("vlmrl", "numpy", "torch", "stable-baselines3", "gymnasium", "carla")
 
 
@@ -86,6 +96,7 @@ class EpisodeTask:
     route_length_m: float
     world: str = "sim"
     max_steps: int | None = None
+    carla: CarlaConfig | None = None  # the server of a CARLA world (see EvalSettings)
 
     def where(self) -> dict[str, Any]:
         """The fields of the task a RouteEpisode repeats."""
@@ -104,7 +115,8 @@ class EpisodeTask:
 
 @dataclass(frozen=True)
 class EvalSettings:
-    """What to evaluate on: maps, densities, seeds, N episodes per route, the route split."""
+    """What to evaluate on: maps, densities, seeds, N episodes per route, the route split, the world; on
+    CARLA, `carla` is the server every env connects to (its host, port_for(0) and tm_port_for(0))."""
 
     maps: tuple[str, ...]
     traffic: tuple[str, ...] = DENSITIES
@@ -114,6 +126,7 @@ class EvalSettings:
     route_indices: tuple[int, ...] | None = None  # a subset of the split's routes (default: all)
     max_steps: int | None = None
     world: str = "sim"
+    carla: CarlaConfig | None = None
 
     def check(self) -> None:
         """UserError for any value that cannot be evaluated (before any work is done)."""
@@ -141,8 +154,11 @@ class EvalSettings:
                 raise UserError(f"--{name} lists a value twice: {', '.join(map(str, values))}")
 
     def to_dict(self) -> dict[str, Any]:
-        """The settings as JSON-ready data (tuples as lists)."""
+        """The settings as JSON-ready data (tuples as lists); `carla` only for a CARLA world, as its dict."""
         data = asdict(self)
+        data.pop("carla")
+        if self.world == "carla":
+            data["carla"] = (self.carla or CarlaConfig()).model_dump(mode="json")
         return {key: list(value) if isinstance(value, tuple) else value for key, value in data.items()}
 
 
@@ -192,6 +208,7 @@ def plan_tasks(settings: EvalSettings, routes: dict[str, list[dict[str, Any]]]) 
             route_length_m=route["length_m"],
             world=settings.world,
             max_steps=settings.max_steps,
+            carla=settings.carla,
         )
         for name in settings.maps
         for density in settings.traffic
@@ -201,17 +218,38 @@ def plan_tasks(settings: EvalSettings, routes: dict[str, list[dict[str, Any]]]) 
     ]
 
 
+def check_jobs(jobs: int, world: str) -> None:
+    """UserError for more than one job on CARLA: each would need a server of its own, and one process
+    drives a CARLA server as fast as it steps."""
+    if jobs > 1 and world == "carla":
+        raise UserError(f"--jobs {jobs}: CARLA evaluation runs in one process on one server; use --jobs 1")
+
+
+def eval_env(map_name: str, traffic: str, world: str, carla: CarlaConfig | None):
+    """An eval-mode env on `map_name`: on CARLA connected to `carla`'s first server, as training's env 0."""
+    from vlmrl.worlds import make_env
+
+    return make_env(
+        map_name,
+        traffic,
+        world=world,
+        eval_mode=True,
+        seed=0,  # every episode's reset reseeds the world; 0 keeps construction the same everywhere
+        success_radius_m=SUCCESS_RADIUS_M,
+        world_kwargs={"carla": carla} if world == "carla" else None,
+    )
+
+
 def check_policy(policy: PolicySpec, settings: EvalSettings) -> Any:
     """A checkpoint's model, once it loaded and fits each map's env (UserError otherwise); None for the
     autopilot and random policies, which need no check."""
     if policy.kind != "checkpoint":
         return None
     from vlmrl.rl.checkpoints import check_spaces, load_policy_model
-    from vlmrl.worlds import make_env
 
     model = load_policy_model(policy.model_path, policy.algo)
     for name in settings.maps:
-        env = make_env(name, "empty", world=settings.world, eval_mode=True, seed=0)
+        env = eval_env(name, "empty", settings.world, settings.carla)
         try:
             check_spaces(model, env, policy.model_path, f"the env on map {name!r}")
         finally:
@@ -242,16 +280,7 @@ class EpisodeRunner:
         """The env for a task's map, density and world, built on first use."""
         key = (task.map, task.traffic, task.world)
         if key not in self.envs:
-            from vlmrl.worlds import make_env
-
-            self.envs[key] = make_env(
-                task.map,
-                task.traffic,
-                world=task.world,
-                eval_mode=True,
-                seed=0,  # every episode's reset reseeds the world; 0 keeps construction the same everywhere
-                success_radius_m=SUCCESS_RADIUS_M,
-            )
+            self.envs[key] = eval_env(task.map, task.traffic, task.world, task.carla)
         return self.envs[key]
 
     def actor(self, task: EpisodeTask) -> Callable[[Any, Any], np.ndarray]:
@@ -322,8 +351,12 @@ def run_tasks(
     model: Any = None,
 ) -> list[RouteEpisode]:
     """The records of `tasks` in their order; `jobs` > 1 runs them in that many spawned processes
-    (each loads the checkpoint itself), otherwise here (with `model`, if already loaded)."""
+    (each loads the checkpoint itself; not on CARLA, see check_jobs), otherwise here (with `model`, if
+    already loaded)."""
     from tqdm import tqdm
+
+    for world in {task.world for task in tasks}:
+        check_jobs(jobs, world)
 
     records: list[RouteEpisode | None] = [None] * len(tasks)
     bar = tqdm(total=len(tasks), desc="eval", unit="ep", file=sys.stderr, disable=not progress)
@@ -396,7 +429,7 @@ def evaluation_document(
             "route_deviation_m": ROUTE_DEVIATION_M,
         },
         "driving_score": {
-            "computed_on": "the vlmrl embedded simulator (not CARLA): comparable in form, not in value",
+            "computed_on": COMPUTED_ON[settings.world],
             "version": LEADERBOARD_VERSION,
             "coefficients": INFRACTION_PENALTIES,
             "ending_infractions": list(ROUTE_ENDING_INFRACTIONS),

@@ -2,7 +2,9 @@
 
 `validator(config)` is the hook `vlmrl train` hands to the Trainer: it drives a checkpoint's policy
 deterministically on the first `train.validation_routes` validation routes of the training map (spawn
-pairs disjoint from the 10 test routes) at the training density, one episode each, seed 0.
+pairs disjoint from the 10 test routes) at the training density, one episode each, seed 0. On CARLA it
+connects to the server slot after the training envs' (`vlmrl.worlds.validation_carla`), never to a
+server a training env is ticking.
 """
 
 from __future__ import annotations
@@ -14,17 +16,21 @@ from vlmrl.config import ExperimentConfig
 from vlmrl.eval.protocol import EvalSettings, PolicySpec, map_routes, plan_tasks, run_tasks
 from vlmrl.metrics import summarize_routes
 from vlmrl.rl.training import Validator
+from vlmrl.worlds import validation_carla
 
 
 def validation_settings(config: ExperimentConfig) -> EvalSettings:
-    """The validation episodes of a run: its map and density, seed 0, the first N validation routes."""
+    """The validation episodes of a run: its map and density, seed 0, the first N validation routes; on
+    CARLA on the validation server (port slot train.n_envs)."""
+    world = config.env.world
     settings = EvalSettings(
         maps=(config.env.map,),
         traffic=(config.env.traffic,),
         seeds=(0,),
         routes="validation",
         route_indices=tuple(range(config.train.validation_routes)),
-        world=config.env.world,
+        world=world,
+        carla=validation_carla(config.carla, config.train.n_envs) if world == "carla" else None,
     )
     settings.check()
     return settings

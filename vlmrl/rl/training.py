@@ -160,7 +160,9 @@ def check_runnable(config: ExperimentConfig):
     from vlmrl.worlds import check_world
 
     method = reward_method_from_config(config)
-    check_world(config.env.world, config.carla, config.train.n_envs)
+    check_world(
+        config.env.world, config.carla, config.train.n_envs, validation=config.train.validate_every > 0
+    )
     load_map(config.env.map)
     encoder = None
     if method.needs_vlm:

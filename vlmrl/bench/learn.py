@@ -161,6 +161,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
         traffic=(config.env.traffic,),
         seeds=tuple(job["test_seeds"]),
         world=config.env.world,
+        carla=config.carla if config.env.world == "carla" else None,
     )
     settings.check()
     tasks = plan_tasks(settings, map_routes(settings))

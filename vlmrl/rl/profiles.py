@@ -24,6 +24,10 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
         # test routes SR 0.6 vs 0.5, collision rate 0.33 vs 0.50.
         "algo.sac.shared_encoder": True,
         "algo.sac.gradient_steps": 12,
+        # 3-step returns carry the collision penalty and the speed reward back 3x faster per update, at
+        # no cost per update. Side by side for 20 CPU-minutes each (`vlmrl bench learn`, docs/results):
+        # validation SR 0.7 vs 0.0 at 19 CPU-minutes.
+        "algo.sac.n_steps": 3,
         "algo.sac.learning_starts": 2_000,
         # With 5-10x fewer gradient steps per env step than the paper, SAC's learned temperature would take
         # 5-10x more env steps to fall from SB3's initial 1.0 (measured with 6 per 64: 0.99 -> 0.89 over 15k

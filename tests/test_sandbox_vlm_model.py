@@ -141,13 +141,16 @@ def test_eval_rollouts_score_real_crashes_and_close_autopilot_traffic(capsys):
     assert set(result["rollout_frames"]) == {
         "collision",
         "imminent",
+        "last_second",
         "clear",
         "safe_traffic",
         "close_traffic",
     }
     assert result["rollout_frames"]["collision"] == 1
+    assert result["rollout_frames"]["imminent"] <= result["rollout_frames"]["last_second"] <= 15
     paper = result["pairs"][0]
-    assert "auc_vs_close_traffic" in paper["rollouts"]
+    for key in ("auc_vs_close_traffic", "auc_imminent_vs_close_traffic", "auc_last_second_vs_close_traffic"):
+        assert key in paper["rollouts"]
     for kind, (low, mid, high) in paper["rollout_clg_percentiles"].items():
         assert -1.0 <= low <= mid <= high <= 1.0, kind  # half a difference of two cosines
     assert paper["rollout_clg_percentiles"]["collision"][1] < paper["rollout_clg_percentiles"]["clear"][1]
@@ -200,3 +203,55 @@ def test_vlm_sr_threshold_splits_crashes_from_passing_traffic(encoder, held_out_
         for name, frames in held_out_scenes.items()
     }
     assert success["collision"] < 0.2 and success["passing"] > 0.8, success
+
+
+def _rear_end_run(graph, seed: int, crash: bool):
+    """The ego on a route of an empty town with one car standing 60 m along it: held at 23 km/h into the
+    car (`crash`) or driven by the autopilot, which stops behind it; (frames, ended by a collision)."""
+    from vlmrl.core.state import Termination
+    from vlmrl.envs.autopilot import Autopilot
+    from vlmrl.envs.driving_env import DrivingEnv
+    from vlmrl.sim.world import SimWorld
+
+    env = DrivingEnv(SimWorld(graph, seed=seed), traffic="empty", seed=seed)
+    env.reset(seed=seed)
+    plan = env.route
+    lane = int(plan.lanes[60])
+    along = np.linspace(0.0, graph.lane_length_m[lane], 400)
+    s = along[np.argmin([np.linalg.norm(graph.lane_point(lane, x)[0] - plan.waypoints[60]) for x in along])]
+    env.world.add_vehicle(list(dict.fromkeys(plan.lanes[60:].tolist())), float(s), desired_speed_ms=0.0)
+    pilot, frames = Autopilot(), []
+    for _ in range(400):
+        action = pilot(env)
+        if crash:
+            action[1] = float(np.clip(1.5 * (23.0 / 3.6 - env.snapshot.ego_speed_ms), -1.0, 1.0))
+        _, _, terminated, truncated, info = env.step(action)
+        frames.append(env.vlm_frame().copy())
+        if terminated or truncated:
+            return frames, int(info["state"].termination) == Termination.COLLISION
+    return frames, False
+
+
+def test_target_speed_drops_before_rear_ending_a_standing_car(encoder):
+    """The issue's case, on the held-out town: driving at 23 km/h into a standing car, the frame 0.4 s
+    before contact asks for a clearly lower target speed (shipped vlm_rl window) than the autopilot waiting
+    behind the same car, and the contact frame for about 0 (the first model asked for full speed until
+    contact: 1.0 at 2 s, 1 s and 0.4 s)."""
+    from vlmrl.config import load_config
+    from vlmrl.maps import load_map
+    from vlmrl.rewards import reward_method_from_config
+
+    graph = load_map("grid_large")
+    method = reward_method_from_config(load_config("vlm_rl"))
+    prompts = method.embed_prompts(encoder)
+
+    def normalised(frames):
+        return method.normalised(method.score(encoder.encode_images(np.stack(frames)), prompts))
+
+    frames, crashed = _rear_end_run(graph, seed=1, crash=True)
+    assert crashed
+    one_s, close, contact = normalised([frames[-16], frames[-7], frames[-1]])  # 1 s, 0.4 s, 0 at 15 Hz
+    frames, crashed = _rear_end_run(graph, seed=1, crash=False)
+    assert not crashed
+    waiting = normalised(frames[-30:]).mean()
+    assert close < one_s < 0.9 and close < waiting - 0.15 and contact < 0.1, (one_s, close, contact, waiting)

@@ -13,8 +13,8 @@ vlm:
 reward:
   method: vlm_sr
   # Success threshold on sim(target) for the offline model (the reference's 0.32 is OpenCLIP's):
-  # midway between the medians of its collision (-0.06) and close-traffic (+0.43) frames.
-  params: {threshold: 0.18}
+  # midway between the medians of its collision (-0.14) and close-traffic (+0.28) frames.
+  params: {threshold: 0.07}
 algo:
   name: sac
   net_arch: [500, 300]

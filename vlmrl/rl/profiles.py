@@ -25,8 +25,8 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
         "algo.sac.shared_encoder": True,
         "algo.sac.gradient_steps": 12,
         # 3-step returns carry the collision penalty and the speed reward back 3x faster per update, at
-        # no cost per update. Side by side for 20 CPU-minutes each (`vlmrl bench learn`, docs/results):
-        # validation SR 0.7 vs 0.0 at 19 CPU-minutes.
+        # no cost per update. Side by side for 19 CPU-minutes each (`vlmrl bench learn`, docs/results, one
+        # seed): test SR 0.93 vs 0.13, collision rate 0.07 vs 0.17.
         "algo.sac.n_steps": 3,
         "algo.sac.learning_starts": 2_000,
         # With 5-10x fewer gradient steps per env step than the paper, SAC's learned temperature would take

@@ -27,6 +27,7 @@ def _map_source(town: str) -> str:
 def record(town: str, policy: str) -> dict[str, np.ndarray]:
     """STEPS env steps on `town` with regular traffic, seed 7; ego, actors, observations and both rewards."""
     import gymnasium
+    import torch
 
     import vlmrl  # noqa: F401  (registers the env id)
     from vlmrl.envs.autopilot import Autopilot
@@ -39,7 +40,6 @@ def record(town: str, policy: str) -> dict[str, np.ndarray]:
     encoder = load_encoder("vlmrl-sandbox", device="cpu")
     vlm_rl = create_reward_method("vlm_rl", {"theta_min": -0.25, "theta_max": 0.1})
     chen = create_reward_method("chen")
-    texts = vlm_rl.embed_prompts(encoder)
     obs, info = env.reset()
     ego, actors, digests, vectors, frames, states, ends = [], [], [], [], [], [], []
     for _ in range(STEPS):
@@ -58,7 +58,12 @@ def record(town: str, policy: str) -> dict[str, np.ndarray]:
             obs, info = env.reset()
     env.close()
     batch = type(states[0]).stack(states)
-    score = vlm_rl.score(encoder.encode_images(np.stack(frames)), texts)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # the encoder's sums in one order, whatever the machine's thread count
+    try:
+        score = vlm_rl.score(encoder.encode_images(np.stack(frames)), vlm_rl.embed_prompts(encoder))
+    finally:
+        torch.set_num_threads(threads)
     return {
         "ego": np.asarray(ego),
         "actors": np.asarray(actors),

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from vlmrl.cli import main
+from vlmrl.config import load_config
 
 TINY_SAC = [
     "algo.sac.learning_starts=50",
@@ -151,9 +152,9 @@ def test_traces_rerun_the_evaluated_episode(suite, report):
         for k in ("sim_positive", "sim_negative", "score", "normalised_score")
     )
     assert np.allclose(score, 0.5 * pos - 0.5 * neg, atol=1e-5)  # Eq. 7 with alpha = 0.5
-    assert np.allclose(
-        norm, np.clip((score + 0.25) / 0.35, 0, 1), atol=1e-4
-    )  # Eq. 10, vlm_rl.yaml's thresholds
+    params = load_config("vlm_rl").reward.params  # Eq. 10 with vlm_rl.yaml's thresholds
+    low, high = params["theta_min"], params["theta_max"]
+    assert np.allclose(norm, np.clip((score - low) / (high - low), 0, 1), atol=1e-4)
     assert "sim_positive" not in traces["Chen-SAC_seed0_route0"][0]
     assert "ended by" in (report / "index.md").read_text()
 

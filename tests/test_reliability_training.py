@@ -26,22 +26,12 @@ import pytest
 from conftest import straight_road_xodr
 
 from vlmrl.cli import main
+from vlmrl.experiment.suites import SMOKE_OVERRIDES
 from vlmrl.rl.checkpoints import check_resume, load_policy_model, model_steps
 from vlmrl.rl.training import Trainer, resolve_config
 
 # A tiny expert-reward SAC run (no VLM): checkpoints and log rows come every few dozen steps.
-TINY_SAC = [
-    "algo.sac.learning_starts=100",
-    "algo.sac.train_freq=16",
-    "algo.sac.gradient_steps=2",
-    "algo.sac.batch_size=16",
-    "algo.sac.buffer_size=3000",
-    "algo.net_arch=[32,32]",
-    "train.checkpoint_every=150",
-    "train.log_every=50",
-    "train.labeller_queue=64",
-    "train.validate_every=0",
-]
+TINY_SAC = list(SMOKE_OVERRIDES)
 BASE_STEPS = 300
 
 

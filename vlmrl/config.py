@@ -204,7 +204,7 @@ class SacConfig(Section):
         "update: 2 encoder passes forward and 1 backward per gradient step instead of SB3's 5 and 3)",
     )
     n_steps: int = Field(
-        1, ge=1, description="n-step returns for the critic's target (1: SAC's one-step TD target)"
+        1, ge=1, le=100, description="n-step returns for the critic's target (1: SAC's one-step TD target)"
     )
 
     @field_validator("ent_coef")

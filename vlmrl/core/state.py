@@ -17,7 +17,8 @@ class CollisionKind(enum.IntEnum):
 
     NONE = 0
     VEHICLE = 1
-    STATIC = 2  # kerb, off-road obstacle, anything that is not a vehicle
+    STATIC = 2  # kerb, off-road obstacle, anything that is neither a vehicle nor a walker
+    PEDESTRIAN = 3  # a walker
 
 
 class Termination(enum.IntEnum):
@@ -31,6 +32,7 @@ class Termination(enum.IntEnum):
     ROUTE_END = 5  # evaluation: the route's final waypoint was reached (or passed)
     DISTANCE = 6  # training: the distance budget (3,000 m) was driven
     TIME_LIMIT = 7  # truncation by an outer time limit
+    RED_LIGHT = 8  # entered a junction against a red light (env.traffic_lights: obey)
 
 
 @dataclass

@@ -7,8 +7,9 @@ world (routes, observations, rewards, training, evaluation) sees only these type
 
 from __future__ import annotations
 
+import enum
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -16,6 +17,20 @@ import numpy as np
 from vlmrl.core.graph import LaneGraph
 
 EGO_ID = 0
+
+
+class SignalState(enum.IntEnum):
+    """A traffic light's state, with carla.TrafficLightState's codes."""
+
+    RED = 0
+    YELLOW = 1
+    GREEN = 2
+    OFF = 3
+    UNKNOWN = 4
+
+
+def _no_rows(*trailing: int) -> np.ndarray:
+    return np.zeros((0, *trailing), dtype=np.float64)
 
 
 @dataclass(frozen=True)
@@ -94,7 +109,12 @@ class WorldSnapshot:
     actor_extent: np.ndarray  # (A,2)
     collisions: list[CollisionEvent]
     off_road: bool
-    signals: np.ndarray  # (S,) int traffic-light states (carla.TrafficLightState codes)
+    signals: np.ndarray  # (S,) int64 SignalState of each light, in LaneGraph.signals order
+    walker_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (W,) walkers now
+    walker_xy: np.ndarray = field(default_factory=lambda: _no_rows(2))  # (W,2) m
+    walker_yaw_rad: np.ndarray = field(default_factory=lambda: _no_rows())  # (W,) heading of motion
+    walker_speed_ms: np.ndarray = field(default_factory=lambda: _no_rows())  # (W,)
+    walker_extent: np.ndarray = field(default_factory=lambda: _no_rows(2))  # (W,2) half length, half width
     has_ego: bool = True  # False until spawn_ego (benchmarks run traffic only)
     ego_id: int = EGO_ID
 
@@ -115,6 +135,9 @@ class World(Protocol):
 
     def set_traffic(self, n_vehicles: int) -> None:
         """Replace the background traffic by n_vehicles new vehicles."""
+
+    def set_pedestrians(self, n_walkers: int) -> None:
+        """Replace the walkers by n_walkers new ones on the sidewalks (0: none, the default)."""
 
     def step(self, control: VehicleControl | None) -> WorldSnapshot:
         """Advance one dt under the control (None: no control); the snapshot after the step."""

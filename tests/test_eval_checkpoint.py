@@ -79,3 +79,33 @@ def test_a_step_checkpoint_by_step_or_by_file(run_dir, tmp_path):
     assert by_step == (tmp_path / "b" / "eval.json").read_bytes()
     checkpoint = json.loads(by_step)["policy"]["checkpoint"]
     assert checkpoint["which"] == "step 150" and checkpoint["sha256"] == sha256(step_file)
+
+
+def test_drive_shows_a_trained_checkpoint_driving(run_dir, tmp_path, capsys):
+    """`vlmrl drive RUN --video`: the run's map by default, the checkpoint's deterministic actions (the
+    same episode as a loop over the env with the loaded model), and a video of it."""
+    from vlmrl.rl.checkpoints import load_policy_model
+    from vlmrl.worlds import make_env
+
+    video = tmp_path / "policy.gif"
+    argv = ["drive", str(run_dir), "--start", "2", "--goal", "5", "--traffic", "empty", "--video", str(video)]
+    assert main([*argv, "--json"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["summary"]["policy"]["which"] == "last" and video.stat().st_size > 0
+    model = load_policy_model(run_dir / "last" / "model.zip", "sac")
+    env = make_env("grid_small", "empty", eval_mode=True, seed=0, routes="eval")
+    obs, _ = env.reset(options={"route": (2, 5)})
+    done = False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(model.predict(obs, deterministic=True)[0])
+        done = terminated or truncated
+    env.close()
+    (episode,) = printed["episodes"]
+    assert episode["termination"] == info["termination"]
+    assert episode["distance_m"] == round(float(info["state"].distance_driven_m), 2)
+    assert episode["time_s"] == round(float(env.snapshot.time_s), 2)
+
+
+def test_drive_refuses_a_checkpoint_and_a_policy_together(run_dir, capsys):
+    assert main(["drive", str(run_dir), "--policy", "random"]) == 2
+    assert "not both" in capsys.readouterr().err

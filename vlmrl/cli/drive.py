@@ -1,4 +1,5 @@
-"""`vlmrl drive`: drive episodes with the autopilot or random actions, print results, record a video."""
+"""`vlmrl drive`: drive episodes with a trained checkpoint, the autopilot or random actions; print results,
+record a video (how a user watches a policy drive)."""
 
 from __future__ import annotations
 
@@ -18,14 +19,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `vlmrl drive`."""
     parser = subparsers.add_parser(
         "drive",
-        help="drive episodes with the autopilot or random actions (results, optional video)",
+        help="drive episodes with a checkpoint, the autopilot or random actions (results, optional video)",
         description="Drive episodes on a map; each ends at its route's end (as in evaluation), so success is defined.",
     )
     parser.add_argument(
-        "--map", required=True, help="a shipped town name or a path to an OpenDRIVE .xodr file"
+        "target",
+        nargs="?",
+        metavar="RUN_DIR|CHECKPOINT",
+        help="drive a trained policy: a run folder or a .zip in one",
     )
     parser.add_argument(
-        "--policy", default="autopilot", help=f"one of {', '.join(POLICIES)} (default autopilot)"
+        "--checkpoint", metavar="best|last|STEP", help="which checkpoint of the run (default best, else last)"
+    )
+    parser.add_argument(
+        "--map",
+        help="a shipped town name or an OpenDRIVE .xodr path (default: the run's map; required otherwise)",
+    )
+    parser.add_argument(
+        "--policy",
+        default=None,
+        help=f"instead of a checkpoint: one of {', '.join(POLICIES)} (default autopilot)",
     )
     parser.add_argument("--traffic", default="regular", help=f"one of {', '.join(TRAFFIC)} (default regular)")
     parser.add_argument(
@@ -55,8 +68,19 @@ def check_args(args: argparse.Namespace) -> None:
     """One-line errors for names and numbers argparse cannot check by itself (the map is found, too)."""
     from vlmrl.maps.source import resolve_map
 
-    resolve_map(args.map)
-    if args.policy not in POLICIES:
+    if args.target is not None and args.policy is not None:
+        raise UserError(
+            f"give a run folder / checkpoint or --policy, not both ({args.target}, {args.policy})"
+        )
+    if args.checkpoint is not None and args.target is None:
+        raise UserError("--checkpoint picks a checkpoint of a run: give the run folder too")
+    if args.map is None and args.target is None:
+        raise UserError(
+            "no map: give --map (a shipped town or an .xodr path), or a run folder to drive its map"
+        )
+    if args.map is not None:
+        resolve_map(args.map)
+    if args.policy is not None and args.policy not in POLICIES:
         raise UserError(f"unknown policy {args.policy!r}: use one of {', '.join(POLICIES)}")
     if args.traffic not in TRAFFIC:
         raise UserError(f"unknown traffic density {args.traffic!r}: use one of {', '.join(TRAFFIC)}")
@@ -75,24 +99,31 @@ def run(args: argparse.Namespace) -> int:
     check_args(args)
     from vlmrl.envs.video import check_video_path
 
+    checkpoint = None
+    if args.target is not None:
+        from vlmrl.rl.checkpoints import resolve_checkpoint
+
+        checkpoint = resolve_checkpoint(args.target, args.checkpoint)
+        if checkpoint.config.env.world != "sim":
+            raise UserError(f"{args.target} was trained on a CARLA server: drive it with `vlmrl eval` there")
     video_path = check_video_path(args.video, args.force) if args.video else None
 
     import numpy as np
     from tqdm import tqdm
 
     from vlmrl.core.state import CollisionKind
-    from vlmrl.envs.autopilot import Autopilot
     from vlmrl.envs.video import VideoWriter
     from vlmrl.render.panel import video_panel
     from vlmrl.worlds import make_env
 
-    env = make_env(args.map, args.traffic, eval_mode=True, seed=args.seed, routes=args.routes)
+    map_name = args.map or checkpoint.config.env.map
+    env = make_env(map_name, args.traffic, eval_mode=True, seed=args.seed, routes=args.routes)
     if args.start is not None:
         env.check_spawn_index(args.start, "start")
         env.check_spawn_index(args.goal, "goal")
+    act = policy_actor(args.policy or "autopilot", checkpoint, env)
     n_episodes = args.episodes or (10 if args.routes == "eval" and args.start is None else 1)
     env.action_space.seed(args.seed)
-    autopilot = Autopilot()
     writer = VideoWriter(video_path, env.metadata["render_fps"]) if video_path else None
     episodes = []
     bar = tqdm(range(n_episodes), desc="episodes", unit="ep", file=sys.stderr, disable=n_episodes < 2)
@@ -101,8 +132,7 @@ def run(args: argparse.Namespace) -> int:
         obs, info = env.reset(options=options)
         done = False
         while not done:
-            action = autopilot(env) if args.policy == "autopilot" else env.action_space.sample()
-            obs, _, terminated, truncated, info = env.step(action)
+            obs, _, terminated, truncated, info = env.step(act(env, obs))
             done = terminated or truncated
             if writer is not None:
                 writer.add(
@@ -133,7 +163,7 @@ def run(args: argparse.Namespace) -> int:
         "episodes": len(episodes),
         "map": env.graph.name,
         "traffic": args.traffic,
-        "policy": args.policy,
+        "policy": checkpoint.describe() if checkpoint is not None else (args.policy or "autopilot"),
     }
     if args.json:
         video = {"video": str(video_path)} if video_path else {}
@@ -149,6 +179,23 @@ def run(args: argparse.Namespace) -> int:
         if video_path:
             print(f"video: {video_path}")
     return 0
+
+
+def policy_actor(policy: str, checkpoint, env):
+    """action = act(env, obs): the checkpoint's deterministic action (its spaces checked against the env),
+    the autopilot's, or a uniform random one from the env's seeded action space."""
+    if checkpoint is not None:
+        from vlmrl.rl.checkpoints import check_spaces, load_policy_model
+
+        model = load_policy_model(checkpoint.model_path, checkpoint.config.algo.name)
+        check_spaces(model, env, checkpoint.model_path, "the drive env")
+        return lambda env, obs: model.predict(obs, deterministic=True)[0]
+    if policy == "autopilot":
+        from vlmrl.envs.autopilot import Autopilot
+
+        pilot = Autopilot()
+        return lambda env, obs: pilot(env)
+    return lambda env, obs: env.action_space.sample()
 
 
 def caption(episode: int, env, info: dict) -> str:

@@ -21,6 +21,7 @@ MAX_POINT_SPACING_M = 1.0  # the stored polylines are resampled to at most this 
 SECTION_END_EPS_M = 1e-3  # CARLA returns no waypoint exactly at a section's end, so stay this far inside
 TURN_THRESHOLD_DEG = 35.0  # heading change through a connector above which it is a LEFT/RIGHT turn
 TRAFFIC_LIGHT_TYPE = "1000001"
+SIGNAL_REACH_M = 15.0  # a light on an approach lane governs its connectors only this close to the lane's end
 
 LaneKey = tuple[int, int, int]  # (road id, section index, lane id)
 
@@ -29,7 +30,8 @@ def compile_lane_graph(source: MapSource) -> LaneGraph:
     """Parse `source` with carla.Map and turn its driving lanes into flat arrays."""
     import carla
 
-    sections = _section_bounds(source.opendrive_root())
+    root = source.opendrive_root()
+    sections = _section_bounds(root)
     try:
         cmap = carla.Map(source.name, source.text())
         topology = cmap.get_topology()
@@ -54,7 +56,7 @@ def compile_lane_graph(source: MapSource) -> LaneGraph:
     arrays.update(_neighbor_arrays(keys, sampled, index))
     arrays["successor_start"] = np.cumsum([0] + [len(s) for s in successors], dtype=np.int64)
     arrays["successor_index"] = np.array([j for s in successors for j in s], dtype=np.int64)
-    arrays.update(_signal_arrays(cmap, keys, sections))
+    arrays.update(_signal_arrays(cmap, root, keys, sections, arrays["lane_junction"], successors))
     arrays["conflicts"] = junction_conflicts(
         arrays["lane_start"], arrays["points"], arrays["lane_junction"], successors
     )
@@ -196,11 +198,18 @@ def _neighbor_arrays(keys: list[LaneKey], sampled: dict, index: dict[LaneKey, in
     return {"left_neighbor": left, "right_neighbor": right}
 
 
-def _signal_arrays(cmap, keys: list[LaneKey], sections) -> dict[str, np.ndarray]:
-    """Traffic lights (one per OpenDRIVE signal id) and the lanes whose entry each one controls."""
+def _signal_arrays(
+    cmap, root: ET.Element, keys: list[LaneKey], sections, junction: np.ndarray, successors: list[list[int]]
+) -> dict[str, np.ndarray]:
+    """Traffic lights (one per OpenDRIVE signal id), the junction connectors whose entry each one governs,
+    and the groups of lights (OpenDRIVE controllers) that turn green together."""
     lanes_of_road: dict[int, list[int]] = {}
     for lane, key in enumerate(keys):
         lanes_of_road.setdefault(key[0], []).append(lane)
+    predecessors: list[list[int]] = [[] for _ in keys]
+    for lane, after in enumerate(successors):
+        for successor in after:
+            predecessors[successor].append(lane)
     lights: dict[str, int] = {}
     poses: list[tuple[float, float, float]] = []
     controlled: set[tuple[int, int]] = set()
@@ -216,9 +225,78 @@ def _signal_arrays(cmap, keys: list[LaneKey], sections) -> dict[str, np.ndarray]
             road, section, lane_id = keys[lane]
             s0, s1 = sections[(road, section)]
             if s0 - 1e-6 <= landmark.s <= s1 + 1e-6 and any(lo <= lane_id <= hi for lo, hi in validities):
-                controlled.add((lights[landmark.id], lane))
+                if junction[lane] >= 0:
+                    controlled.add(
+                        (lights[landmark.id], _connector_start(lane, keys, junction, predecessors))
+                    )
+                elif abs(landmark.s - (s1 if lane_id < 0 else s0)) <= SIGNAL_REACH_M:
+                    # A light on the approach governs the connectors its lane leads into.
+                    controlled.update((lights[landmark.id], c) for c in successors[lane] if junction[c] >= 0)
+    signal_lanes = np.array(sorted(controlled), dtype=np.int64).reshape(-1, 2)
+    group, signal_junction = _signal_groups(root, list(lights), signal_lanes, junction)
     return {
         "signals": np.array(poses, dtype=np.float64).reshape(-1, 3),
         "signal_ids": np.array(list(lights), dtype=str),
-        "signal_lanes": np.array(sorted(controlled), dtype=np.int64).reshape(-1, 2),
+        "signal_lanes": signal_lanes,
+        "signal_group": group,
+        "signal_junction": signal_junction,
     }
+
+
+def _connector_start(lane: int, keys: list[LaneKey], junction: np.ndarray, predecessors) -> int:
+    """The first lane of a connector road (its first lane section), where the stop line of its light lies."""
+    while True:
+        before = [
+            p for p in predecessors[lane] if keys[p][0] == keys[lane][0] and junction[p] == junction[lane]
+        ]
+        if len(before) != 1:
+            return lane
+        lane = before[0]
+
+
+def _signal_groups(
+    root: ET.Element, signal_ids: list[str], signal_lanes: np.ndarray, junction: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Group (S,) and junction id (S,) of each light. A group is one OpenDRIVE <controller> (a light no
+    controller names is a group of its own); its junction is the <junction> listing the controller, else
+    the one most of its governed connectors belong to (-1: none). Group numbers ascend in each junction's
+    turn order: the controllers' sequence (the junction's entry first), then the order of their lights."""
+    controller_of: dict[str, str] = {}
+    sequence: dict[str, int] = {}
+    for controller in root.findall("controller"):
+        cid = controller.get("id", "")
+        sequence[cid] = _int_attr(controller, "sequence")
+        for control in controller.iter("control"):
+            controller_of.setdefault(control.get("signalId", ""), cid)
+    junction_of: dict[str, int] = {}
+    for element in root.findall("junction"):
+        for entry in element.findall("controller"):
+            junction_of[entry.get("id", "")] = _int_attr(element, "id")
+            sequence[entry.get("id", "")] = _int_attr(entry, "sequence")
+    members: dict[str, list[int]] = {}
+    for i, signal_id in enumerate(signal_ids):
+        members.setdefault(controller_of.get(signal_id, f"light {signal_id}"), []).append(i)
+    order = []
+    for cid, lights in members.items():
+        if cid in junction_of:
+            junction_id = junction_of[cid]
+        else:
+            ids, counts = np.unique(
+                junction[signal_lanes[np.isin(signal_lanes[:, 0], lights), 1]], return_counts=True
+            )
+            junction_id = int(ids[np.argmax(counts)]) if ids.size else -1
+        order.append((junction_id, sequence.get(cid, 0), lights))
+    group = np.full(len(signal_ids), -1, dtype=np.int64)
+    signal_junction = np.full(len(signal_ids), -1, dtype=np.int64)
+    for number, (junction_id, _, lights) in enumerate(sorted(order, key=lambda o: (o[0], o[1], o[2][0]))):
+        group[lights] = number
+        signal_junction[lights] = junction_id
+    return group, signal_junction
+
+
+def _int_attr(element: ET.Element, name: str) -> int:
+    """An integer attribute, 0 when absent or not an integer."""
+    try:
+        return int(element.get(name, "0"))
+    except ValueError:
+        return 0

@@ -54,10 +54,9 @@ class LaneGraph:
     conflicts: np.ndarray  # int64 (K,2) pairs i<j of connectors of one junction whose paths cross or merge
     signals: np.ndarray  # float64 (S,3) traffic lights x, y, yaw_deg
     signal_ids: np.ndarray  # str (S,) OpenDRIVE signal ids
-    signal_lanes: (
-        np.ndarray
-    )  # int64 (Q,2) rows (signal index, lane index) of the junction connectors whose entry
-    # each light governs; the stop line lies across the connector's start (s = 0)
+    # int64 (Q,2) rows (signal index, lane index): the junction connectors whose entry each light governs;
+    # the stop line lies across the connector's start (s = 0)
+    signal_lanes: np.ndarray
     signal_group: np.ndarray  # int64 (S,) group of lights that turn green together (an OpenDRIVE controller);
     # numbers ascend in each junction's turn order
     signal_junction: np.ndarray  # int64 (S,) junction id whose groups take turns, -1 if none

@@ -63,6 +63,11 @@ class LaneGraph:
     spawn_points: np.ndarray  # float64 (M,3) x, y, yaw_deg
     spawn_lane: np.ndarray  # int64 (M,)
     spawn_s: np.ndarray  # float64 (M,)
+    # Walkways (sidewalks, road crossings), CSR: walkway e is walk_points[walk_start[e] : walk_start[e + 1]]
+    walk_start: np.ndarray  # int64 (E+1,) offsets into walk_points
+    walk_points: np.ndarray  # float64 (WP,2) m, centre lines at <= 1 m spacing
+    walk_crossing: np.ndarray  # bool (E,) the walkway crosses a road: walkers wait for a gap to enter it
+    walk_nodes: np.ndarray  # int64 (E,2) node at a walkway's first and last point (where walkways meet)
     successors: list[list[int]] = field(init=False, repr=False)
     predecessors: list[list[int]] = field(init=False, repr=False)
 

@@ -12,6 +12,7 @@ from vlmrl.core.geometry import wrap_angle
 from vlmrl.core.graph import LaneGraph
 from vlmrl.maps.codes import MarkingType, RoadOption
 from vlmrl.maps.conflicts import junction_conflicts
+from vlmrl.maps.sidewalks import walkway_arrays
 from vlmrl.maps.source import MapSource
 from vlmrl.maps.spawn import derive_spawn_points
 
@@ -66,6 +67,7 @@ def compile_lane_graph(source: MapSource) -> LaneGraph:
             arrays["lane_length_m"], arrays["lane_junction"], successors,
         )
     )  # fmt: skip
+    arrays.update(walkway_arrays(cmap, root, sections, arrays))
     return LaneGraph.from_arrays(source.name, arrays)
 
 

@@ -1,8 +1,9 @@
 """SimWorld, the embedded vectorised simulator: an implementation of vlmrl.core.world.World.
 
 SimWorld steps at 1/15 s: the ego follows a kinematic bicycle under (steer, throttle, brake); background
-vehicles follow lanes with IDM and junction reservations (vlmrl.sim.traffic); every vehicle pair is
-tested for oriented-box overlap each step. Frame = CARLA's (x east, y south, yaw from +x toward +y).
+vehicles follow lanes with IDM and junction reservations (vlmrl.sim.traffic) and, with traffic_lights,
+stop at red lights (vlmrl.sim.signals); every vehicle pair is tested for oriented-box overlap each step.
+Frame = CARLA's (x east, y south, yaw from +x toward +y).
 """
 
 from __future__ import annotations
@@ -15,17 +16,18 @@ import numpy as np
 
 from vlmrl.core.geometry import wrap_angle
 from vlmrl.core.state import CollisionKind
-from vlmrl.core.world import EGO_ID, CollisionEvent, EgoParams, VehicleControl, WorldSnapshot
+from vlmrl.core.world import EGO_ID, CollisionEvent, EgoParams, SignalState, VehicleControl, WorldSnapshot
 from vlmrl.sim.dynamics import EgoState, step_bicycle
 from vlmrl.sim.idm import IdmParams
 from vlmrl.sim.lanes import ConnectorIndex, DrivableMask, LaneLocator, LaneTable
+from vlmrl.sim.signals import SignalCycle
 from vlmrl.sim.traffic import Obstacle, Traffic, TrafficParams
+from vlmrl.sim.traffic.stoplines import StopLines
 
 if TYPE_CHECKING:
     from vlmrl.maps import LaneGraph
 
 DT = 1.0 / 15.0
-SIGNAL_GREEN = 2  # carla.TrafficLightState.Green; lights are not simulated, so every light is green
 CLEAR_RADIUS_M = 10.0  # background vehicles this close to a (re)spawned ego are moved elsewhere
 
 
@@ -38,6 +40,7 @@ class _Stats:
     stuck_removals: int = 0
     deadlocks_resolved: int = 0
     ego_collisions: int = 0
+    red_light_runs: int = 0
 
 
 class SimWorld:
@@ -45,6 +48,8 @@ class SimWorld:
 
     reset(seed) re-seeds and respawns the current number of background vehicles; set_traffic(n) replaces
     them by n new ones. Controls outside their ranges are clipped; a NaN control raises ValueError.
+    traffic_lights=False: every light is GREEN and nothing stops for one; True: the lights cycle (seeded
+    offsets per junction) and background vehicles obey them (a no-op on a map without lights).
     """
 
     def __init__(
@@ -57,6 +62,7 @@ class SimWorld:
         ego_params: EgoParams | None = None,
         traffic_params: TrafficParams | None = None,
         idm_params: IdmParams | None = None,
+        traffic_lights: bool = False,
     ) -> None:
         if not 0.0 <= steer_smoothing < 1.0:
             raise ValueError(f"steer_smoothing must be in [0, 1), got {steer_smoothing}")
@@ -68,15 +74,17 @@ class SimWorld:
         self.drivable = DrivableMask(graph, self.table, off_road_margin_m)
         self.connectors = ConnectorIndex(self.table)
         self.locator = LaneLocator(self.table)
+        self.lights = SignalCycle(graph) if traffic_lights and len(graph.signals) else None
         self.traffic = Traffic(
             self.table,
             graph.spawn_lane,
             graph.spawn_s,
             traffic_params or TrafficParams(),
             idm_params or IdmParams(),
+            None if self.lights is None else StopLines(graph.n_lanes, graph.signal_lanes),
         )
         self.ego_extent = np.array([self.ego_params.half_length_m, self.ego_params.half_width_m])
-        self.signal_states = np.full(len(graph.signals), SIGNAL_GREEN, dtype=np.int64)
+        self.signal_states = np.full(len(graph.signals), int(SignalState.GREEN), dtype=np.int64)
         self.n_vehicles = 0
         self.reset(seed)
 
@@ -93,6 +101,9 @@ class SimWorld:
         self.ego: EgoState | None = None
         self.applied = VehicleControl()
         self._stats = _Stats()
+        if self.lights is not None:
+            self.lights.reset(seed)
+            self.signal_states = self.lights.states(self.time_s)
         self.traffic.populate(self.n_vehicles, np.random.default_rng(respawn), None)
 
     def spawn_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot:
@@ -135,13 +146,17 @@ class SimWorld:
             )
         self.time_s += self.dt
         self.frame += 1
-        events = self.traffic.step(self.dt, self.time_s, self.rng, obstacle)
+        lights = None
+        if self.lights is not None:
+            self.signal_states = lights = self.lights.states(self.time_s)
+        events = self.traffic.step(self.dt, self.time_s, self.rng, obstacle, lights)
         stats = self._stats
         stats.steps += 1
         stats.background_collisions += len(events.crashes)
         stats.respawns += events.respawned
         stats.stuck_removals += events.stuck
         stats.deadlocks_resolved += events.deadlocks
+        stats.red_light_runs += events.red_light_runs
         stats.max_stopped_s = max(stats.max_stopped_s, self.traffic.max_stopped_s)
         collisions = []
         if self.ego is not None:
@@ -169,6 +184,7 @@ class SimWorld:
             "stuck_removals": s.stuck_removals,
             "deadlocks_resolved": s.deadlocks_resolved,
             "ego_collisions": s.ego_collisions,
+            "red_light_runs": s.red_light_runs,
         }
 
     def add_vehicle(

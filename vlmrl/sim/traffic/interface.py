@@ -46,3 +46,4 @@ class TrafficEvents:
     respawned: int = 0  # vehicles put in anew (after a dead end, a crash, stuck, a deadlock, an empty slot)
     stuck: int = 0  # vehicles removed for standing still longer than TrafficParams.stuck_timeout_s
     deadlocks: int = 0  # vehicles removed to break a cycle of vehicles waiting on each other
+    red_light_runs: int = 0  # vehicles whose front crossed a stop line while its light was red

@@ -4,7 +4,9 @@ A vehicle approaching a junction asks for the connector lanes it will drive (its
 granted them unless a vehicle holding a conflicting connector (from the lane table's conflict matrix:
 listed conflicts plus centre lines that come close), or the ego standing on one, is inside. A vehicle
 without a grant stops at the junction entry; a grant is held until the vehicle's rear leaves the
-junction, so a vehicle inside is never stopped by a later arrival.
+junction, so a vehicle inside is never stopped by a later arrival. With traffic lights, a vehicle that
+must stop at a light's line (stoplines) holds there, asks for nothing beyond it and gives back what it
+held there, so a red approach never blocks a green one.
 """
 
 from __future__ import annotations
@@ -17,11 +19,13 @@ from vlmrl.sim.traffic.fleet import Fleet
 from vlmrl.sim.traffic.interface import Obstacle, TrafficParams
 from vlmrl.sim.traffic.leaders import Leaders
 from vlmrl.sim.traffic.paths import find_next_crossing
+from vlmrl.sim.traffic.stoplines import SignalStops
 
 EXIT_MOVING_MS = 1.0  # a vehicle beyond the junction this fast will make room
 HEAD_DISTANCE_M = 6.0  # a queue head this close to its junction claims its turn
 DEADLOCK_GAP_M = 8.0  # only a leader this close blocks (a leader found around a loop does not)
 STALE_MARGIN_M = 0.5  # a grant is taken back only from a vehicle this far before its crossing
+LINE_EPS_M = 0.01  # a crossing starting this close to a stop line starts at it
 
 
 def junction_control(
@@ -33,9 +37,12 @@ def junction_control(
     time_s: float,
     ego: Obstacle | None,
     grant: bool,
+    stops: SignalStops | None = None,
 ) -> np.ndarray:
     """Each vehicle's gap (N,) m to the stop line of a junction it may not enter yet (inf: none);
-    with `grant`, crossings are granted first (first come, first served).
+    with `grant`, crossings are granted first (first come, first served). With `stops` (traffic
+    lights), the line of a light a vehicle must stop at holds it too, once it is that close, and
+    no crossing beyond that line is granted.
 
     A vehicle asks once it is within braking distance + a margin of its next crossing. The queue head
     of each approach that is close to the line claims the crossing in arrival order: a later vehicle
@@ -46,6 +53,11 @@ def junction_control(
     braking = fleet.speed**2 / (2.0 * idm.comfort_decel_ms2) + fleet.speed * idm.time_headway_s
     asking = fleet.active & (fleet.held[:, 1, 0] < 0) & (to_line < braking + params.approach_margin_m)
     line_gap = np.where(asking, np.maximum(to_line, 0.0), np.inf)
+    at_light = None
+    if stops is not None:
+        near = stops.stop & (stops.line_m < braking + params.approach_margin_m)
+        line_gap = np.where(near, np.minimum(line_gap, stops.line_m), line_gap)
+        at_light = near & (stops.line_m <= to_line + LINE_EPS_M)  # the light's line is at its crossing
     if not grant:  # grants are decided every few steps only; stop lines hold in between
         return line_gap
     candidates = asking.nonzero()[0]
@@ -71,9 +83,10 @@ def junction_control(
     if len(candidates) > 1:
         mutual = table.conflict_padded[groups[:, :, None, None], groups[None, None, :, :]].any(axis=(1, 3))
     order = np.lexsort((to_line[candidates], fleet.arrival[candidates])).tolist()
+    waits = np.zeros(len(candidates), dtype=bool) if at_light is None else at_light[candidates]
     claimed: list[int] = []
     for idx in order:
-        if queued[idx] or no_exit[idx]:  # neither may claim: nobody waits on them
+        if queued[idx] or no_exit[idx] or waits[idx]:  # none of them may claim: nobody waits on them
             continue
         if blocked[idx] or (claimed and mutual[idx, claimed].any()):
             if head[idx]:
@@ -128,6 +141,18 @@ def release_passed(fleet: Fleet) -> None:
             _drop_first_hold(fleet, slot)
 
 
+def yield_to_lights(fleet: Fleet, table: LaneTable, stops: SignalStops) -> None:
+    """Give back the crossings a vehicle holds at or beyond a light's line it must stop at (granted before
+    the light turned), so that conflicting approaches that now have green may go."""
+    line = fleet.s + fleet.extent[:, 0] + stops.line_m - LINE_EPS_M  # (N,) the line, in path coordinates
+    beyond = stops.stop[:, None] & (fleet.held[:, :, 0] >= 0) & (fleet.held_start >= line[:, None])
+    for slot in beyond.any(axis=1).nonzero()[0]:
+        for k in range(beyond.shape[1] - 1, -1, -1):
+            if beyond[slot, k]:
+                _clear_hold(fleet, slot, k)
+        find_next_crossing(fleet, table, slot)
+
+
 def revoke_stale(fleet: Fleet, table: LaneTable, time_s: float, patience_s: float) -> None:
     """Take grants back from vehicles stopped before their crossing for patience_s (let others go)."""
     stale = (
@@ -141,6 +166,13 @@ def revoke_stale(fleet: Fleet, table: LaneTable, time_s: float, patience_s: floa
         fleet.held_start[slot] = -np.inf
         fleet.held_end[slot] = -np.inf
         find_next_crossing(fleet, table, slot)
+
+
+def _clear_hold(fleet: Fleet, slot: int, k: int) -> None:
+    """Forget held crossing k (the farther one, or the nearer with the farther already forgotten)."""
+    fleet.held[slot, k] = -1
+    fleet.held_start[slot, k] = -np.inf
+    fleet.held_end[slot, k] = -np.inf
 
 
 def _drop_first_hold(fleet: Fleet, slot: int) -> None:

@@ -9,10 +9,11 @@ from vlmrl.sim.lanes import LaneTable
 from vlmrl.sim.traffic.contacts import contact_candidates, detect_collisions
 from vlmrl.sim.traffic.fleet import Fleet, Roster
 from vlmrl.sim.traffic.interface import Obstacle, TrafficEvents, TrafficParams
-from vlmrl.sim.traffic.junctions import junction_control, release_passed
+from vlmrl.sim.traffic.junctions import junction_control, release_passed, yield_to_lights
 from vlmrl.sim.traffic.leaders import Leaders, geometric_ego_leader, needs_geometric_search, path_leaders
 from vlmrl.sim.traffic.paths import advance, curve_speed
 from vlmrl.sim.traffic.spawning import Spawner
+from vlmrl.sim.traffic.stoplines import WAIT_RANGE_M, StopLines, red_light_runs
 from vlmrl.sim.traffic.upkeep import Removals, count_stopped_time, maintain
 
 GRANT_EVERY_STEPS = 3  # junction grants are decided at 5 Hz
@@ -24,7 +25,8 @@ NO_REMOVALS = Removals()
 class Traffic:
     """The background vehicles of one world: a Fleet of slot arrays, stepped together.
 
-    Resizing (populate, add_slots) restarts the grant and maintenance clocks and max_stopped_s.
+    Resizing (populate, add_slots) restarts the grant and maintenance clocks and max_stopped_s. With
+    `stop_lines`, vehicles obey the light states each step is given.
     """
 
     def __init__(
@@ -34,8 +36,10 @@ class Traffic:
         spawn_s: np.ndarray,
         params: TrafficParams,
         idm: IdmParams,
+        stop_lines: StopLines | None = None,
     ) -> None:
         self.table = table
+        self.stop_lines = stop_lines
         self.params = params
         self.idm = idm
         self.spawner = Spawner(table, spawn_lane, spawn_s, params)
@@ -84,17 +88,26 @@ class Traffic:
 
     # ----------------------------------------------------------------------------------------- step
 
-    def step(self, dt: float, time_s: float, rng: np.random.Generator, ego: Obstacle | None) -> TrafficEvents:
-        """Advance all vehicles by dt; returns this step's events.
+    def step(
+        self,
+        dt: float,
+        time_s: float,
+        rng: np.random.Generator,
+        ego: Obstacle | None,
+        signal_states: np.ndarray | None = None,
+    ) -> TrafficEvents:
+        """Advance all vehicles by dt; returns this step's events. `signal_states` (S,) SignalState
+        are the lights' states now (with stop_lines; None: no lights).
 
         1. leaders: in lane coordinates, then the ego by geometry where lanes cannot place it;
         2. contact candidates, from the positions before the move;
-        3. junction stop lines (grants decided every GRANT_EVERY_STEPS steps);
+        3. traffic lights' stop lines (grants beyond a line to stop at given back), then junction stop
+           lines (grants decided every GRANT_EVERY_STEPS steps);
         4. IDM and the move (curve speeds ahead; never past the leader's bumper; crashed ones stand);
         5. vehicles past their lane's end pass onto the next one (respawned at a dead end); new poses;
         6. crossings left behind are released;
         7. collisions on the moved boxes;
-        8. stopped time, before any removal;
+        8. stopped time (not while waiting for a light), before any removal;
         9. every MAINTENANCE_EVERY_STEPS steps, upkeep: removals, stale grants, empty slots refilled.
         """
         self._tick += 1
@@ -102,13 +115,21 @@ class Traffic:
         leaders = self._find_leaders(ego)
         pairs = contact_candidates(fleet, self.roster, ego)
         grant = self._tick % GRANT_EVERY_STEPS == 0
-        line_gap = junction_control(fleet, self.table, leaders, self.params, self.idm, time_s, ego, grant)
-        self._move(dt, leaders, line_gap)
+        stops, waiting = None, None
+        if self.stop_lines is not None and signal_states is not None:
+            stops = self.stop_lines.find(fleet, signal_states, self.idm)
+            yield_to_lights(fleet, self.table, stops)
+            waiting = stops.stop & (stops.line_m < WAIT_RANGE_M)
+        line_gap = junction_control(
+            fleet, self.table, leaders, self.params, self.idm, time_s, ego, grant, stops
+        )
+        moved = self._move(dt, leaders, line_gap)
+        runs = 0 if stops is None else red_light_runs(stops, moved)
         respawned = self._pass_lane_ends(rng, ego)
         self._update_poses()
         release_passed(fleet)
         crashes, ego_contacts = detect_collisions(fleet, pairs, ego, time_s, self.params.crash_freeze_s)
-        self.max_stopped_s = count_stopped_time(fleet, dt)
+        self.max_stopped_s = count_stopped_time(fleet, dt, waiting)
         removals = NO_REMOVALS
         if self._tick % MAINTENANCE_EVERY_STEPS == 0:
             elapsed_s = dt * MAINTENANCE_EVERY_STEPS
@@ -121,6 +142,7 @@ class Traffic:
             respawned=respawned + removals.respawned,
             stuck=removals.stuck,
             deadlocks=removals.deadlocks,
+            red_light_runs=runs,
         )
 
     def _find_leaders(self, ego: Obstacle | None) -> Leaders:
@@ -132,9 +154,10 @@ class Traffic:
             geometric_ego_leader(self.fleet, self.table, leaders, ego, self.params.lateral_margin_m)
         return leaders
 
-    def _move(self, dt: float, leaders: Leaders, line_gap: np.ndarray) -> None:
+    def _move(self, dt: float, leaders: Leaders, line_gap: np.ndarray) -> np.ndarray:
         """IDM towards the nearer of leader and stop line, at most the desired and curve speeds; speeds stay
-        >= 0 and nobody moves past its leader's bumper; empty slots and crashed vehicles stand still."""
+        >= 0 and nobody moves past its leader's bumper; empty slots and crashed vehicles stand still.
+        Returns each vehicle's move (N,) m."""
         fleet = self.fleet
         gap = np.minimum(leaders.gap, line_gap)
         lead_speed = np.where(line_gap < leaders.gap, 0.0, leaders.speed)
@@ -145,6 +168,7 @@ class Traffic:
         move[~fleet.active | (fleet.crashed_until < np.inf)] = 0.0
         fleet.speed = move * (1.0 / dt)
         fleet.s += move
+        return move
 
     def _pass_lane_ends(self, rng: np.random.Generator, ego: Obstacle | None) -> int:
         """Put vehicles past their lane's end onto the next lane (respawned at a dead end); returns the

@@ -28,9 +28,14 @@ class Removals(NamedTuple):
     deadlocks: int = 0  # removed to break a cycle of vehicles waiting on each other
 
 
-def count_stopped_time(fleet: Fleet, dt: float) -> float:
-    """Add dt to the stopped time of standing vehicles (reset for moving ones); returns the longest, s."""
-    fleet.stopped_s = np.where(fleet.speed < STOPPED_MS, fleet.stopped_s + dt, 0.0)
+def count_stopped_time(fleet: Fleet, dt: float, waiting: np.ndarray | None = None) -> float:
+    """Add dt to the stopped time of standing vehicles (reset for moving ones); returns the longest, s.
+    Vehicles `waiting` (N,) for a traffic light keep their stopped time: waiting for green is no jam."""
+    standing = fleet.speed < STOPPED_MS
+    if waiting is None:
+        fleet.stopped_s = np.where(standing, fleet.stopped_s + dt, 0.0)
+    else:
+        fleet.stopped_s = np.where(standing, fleet.stopped_s + np.where(waiting, 0.0, dt), 0.0)
     fleet.stopped_s[~fleet.active] = 0.0
     return float(fleet.stopped_s.max(initial=0.0))
 

@@ -42,7 +42,7 @@ from vlmrl.carla.server import CarlaServer, carla_root, is_local
 from vlmrl.config import CarlaConfig
 from vlmrl.core.errors import UserError, WorldConnectionLost
 from vlmrl.core.graph import LaneGraph
-from vlmrl.core.world import CollisionEvent, EgoParams, VehicleControl, WorldSnapshot
+from vlmrl.core.world import CollisionEvent, EgoParams, SignalState, VehicleControl, WorldSnapshot
 from vlmrl.maps.source import MapSource, resolve_map
 
 DT = 1.0 / 15.0
@@ -66,7 +66,6 @@ WEATHER = {
     "precipitation": 0.0,
     "sun_altitude_angle": 45.0,
 }  # one weather, train and eval
-SIGNAL_UNKNOWN = 4  # carla.TrafficLightState.Unknown, for graph signals no light actor matched
 
 T = TypeVar("T")
 
@@ -584,7 +583,8 @@ class CarlaWorld:
         return centre is not None and not bool(on_road(self.graph, centre, self.off_road_margin_m)[0])
 
     def _signals(self) -> np.ndarray:
-        states = np.full(len(self.graph.signals), SIGNAL_UNKNOWN, dtype=np.int64)
+        # UNKNOWN for the graph's signals no light actor matched.
+        states = np.full(len(self.graph.signals), int(SignalState.UNKNOWN), dtype=np.int64)
         for i, light in self._lights:
             states[i] = int(light.state)
         return states

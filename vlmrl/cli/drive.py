@@ -1,5 +1,6 @@
 """`vlmrl drive`: drive episodes with a trained checkpoint, the autopilot or random actions; print results,
-record a video (how a user watches a policy drive)."""
+record a video (how a user watches a policy drive). `--scenario NAME` drives a scenario preset's episodes
+(vlmrl.scenarios) instead of the map's routes: on --map, else the preset's own town."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import sys
 
 from vlmrl.core.errors import UserError
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
+from vlmrl.scenarios import SCENARIO_NAMES, check_scenario_name
 
 POLICIES = ("autopilot", "random")
 ROUTE_SOURCES = ("eval", "random")
@@ -40,7 +42,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help=f"instead of a checkpoint: one of {', '.join(POLICIES)} (default autopilot)",
     )
-    parser.add_argument("--traffic", default="regular", help=f"one of {', '.join(TRAFFIC)} (default regular)")
+    parser.add_argument(
+        "--traffic",
+        default=None,
+        help=f"one of {', '.join(TRAFFIC)} (default regular; a scenario's own, empty, with --scenario)",
+    )
+    parser.add_argument(
+        "--scenario",
+        metavar="NAME",
+        help="drive a scenario preset's episodes (seeded: same --seed, same episodes): "
+        + ", ".join(SCENARIO_NAMES),
+    )
     parser.add_argument(
         "--seed", type=int, default=0, help="seed of the world, the routes and the random policy"
     )
@@ -50,7 +62,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="eval: the map's 10 evaluation routes; random: random spawn-point pairs",
     )
     parser.add_argument(
-        "--episodes", type=int, default=None, help="number of episodes (default: 10 eval, 1 random)"
+        "--episodes",
+        type=int,
+        default=None,
+        help="number of episodes (default: 10 eval, 1 random or scenario)",
     )
     parser.add_argument(
         "--start", type=int, default=None, help="start spawn index (with --goal: drive that route)"
@@ -74,15 +89,24 @@ def check_args(args: argparse.Namespace) -> None:
         )
     if args.checkpoint is not None and args.target is None:
         raise UserError("--checkpoint picks a checkpoint of a run: give the run folder too")
-    if args.map is None and args.target is None:
+    if args.map is None and args.target is None and args.scenario is None:
         raise UserError(
             "no map: give --map (a shipped town or an .xodr path), or a run folder to drive its map"
         )
     if args.map is not None:
         resolve_map(args.map)
+    if args.scenario is not None:
+        check_scenario_name(args.scenario)
+        given = [
+            flag for flag, value in (("--start", args.start), ("--goal", args.goal)) if value is not None
+        ]
+        if given or args.routes != "eval":
+            raise UserError(
+                f"--scenario drives the preset's own routes: drop {', '.join(given) or '--routes'}"
+            )
     if args.policy is not None and args.policy not in POLICIES:
         raise UserError(f"unknown policy {args.policy!r}: use one of {', '.join(POLICIES)}")
-    if args.traffic not in TRAFFIC:
+    if args.traffic is not None and args.traffic not in TRAFFIC:
         raise UserError(f"unknown traffic density {args.traffic!r}: use one of {', '.join(TRAFFIC)}")
     if args.routes not in ROUTE_SOURCES:
         raise UserError(f"unknown route source {args.routes!r}: use one of {', '.join(ROUTE_SOURCES)}")
@@ -116,13 +140,22 @@ def run(args: argparse.Namespace) -> int:
     from vlmrl.render.panel import video_panel
     from vlmrl.worlds import make_env
 
-    map_name = args.map or checkpoint.config.env.map
-    env = make_env(map_name, args.traffic, eval_mode=True, seed=args.seed, routes=args.routes)
+    if args.scenario is not None:
+        from vlmrl.scenarios.registry import make_scenario_env
+
+        env = make_scenario_env(args.scenario, args.map, traffic=args.traffic, seed=args.seed)
+    else:
+        map_name = args.map or checkpoint.config.env.map
+        env = make_env(
+            map_name, args.traffic or "regular", eval_mode=True, seed=args.seed, routes=args.routes
+        )
     if args.start is not None:
         env.check_spawn_index(args.start, "start")
         env.check_spawn_index(args.goal, "goal")
     act = policy_actor(args.policy or "autopilot", checkpoint, env)
-    n_episodes = args.episodes or (10 if args.routes == "eval" and args.start is None else 1)
+    n_episodes = args.episodes or (
+        10 if args.routes == "eval" and args.start is None and args.scenario is None else 1
+    )
     env.action_space.seed(args.seed)
     writer = VideoWriter(video_path, env.metadata["render_fps"]) if video_path else None
     episodes = []
@@ -152,6 +185,7 @@ def run(args: argparse.Namespace) -> int:
                 "routes_completed": round(float(state.routes_completed), 4),
                 "termination": info["termination"],
                 "time_s": round(float(env.snapshot.time_s), 2),
+                **({"scenario": info["scenario"]} if "scenario" in info else {}),
             }
         )
     if writer is not None:
@@ -162,7 +196,8 @@ def run(args: argparse.Namespace) -> int:
         "collision_rate": float(np.mean([e["collided"] for e in episodes])),
         "episodes": len(episodes),
         "map": env.graph.name,
-        "traffic": args.traffic,
+        "traffic": traffic_name(env.n_vehicles),
+        **({"scenario": args.scenario} if args.scenario is not None else {}),
         "policy": checkpoint.describe() if checkpoint is not None else (args.policy or "autopilot"),
     }
     if args.json:
@@ -174,11 +209,28 @@ def run(args: argparse.Namespace) -> int:
                 f"episode {i}: route {e['route'][0]}->{e['route'][1]}  {e['termination']:<10} "
                 f"success={e['success']!s:<5} distance={e['distance_m']:.0f} m  time={e['time_s']:.0f} s"
                 + (f"  collision={e['collision_kind']}" if e["collided"] else "")
+                + (f"  {scenario_line(e['scenario'])}" if "scenario" in e else "")
             )
         print(f"success rate {summary['success_rate']:.2f}, collision rate {summary['collision_rate']:.2f}")
         if video_path:
             print(f"video: {video_path}")
     return 0
+
+
+def traffic_name(n_vehicles: int) -> str:
+    """The density's name for a vehicle count (the count itself if it names none)."""
+    names = [name for name, count in TRAFFIC_DENSITIES.items() if count == n_vehicles]
+    return names[0] if names else str(n_vehicles)
+
+
+def scenario_line(outcome: dict) -> str:
+    """A scenario's outcome in a few words: whether its event happened, and its numbers."""
+    numbers = " ".join(
+        f"{key}={value:.1f}" if isinstance(value, float) else f"{key}={value}"
+        for key, value in outcome.items()
+        if key not in ("scenario", "released", "event") and value is not None
+    )
+    return f"{outcome['scenario']}: event={outcome['event']} {numbers}"
 
 
 def policy_actor(policy: str, checkpoint, env):

@@ -1,0 +1,115 @@
+"""Scenario presets: reproducible, the event happens, the autopilot's outcome, the CLI's checks and eval."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from tests.conftest import shared_map_path, straight_road_xodr
+from vlmrl.core.errors import UserError
+from vlmrl.envs.autopilot import Autopilot
+from vlmrl.scenarios import SCENARIO_NAMES, scenario_names
+from vlmrl.scenarios.registry import SCENARIOS, make_scenario_env
+
+CRUISE_MS = 6.5
+
+
+def drive(env, seed: int, spot: int | None, policy: str = "autopilot", max_steps: int = 1500):
+    """One episode: (trace of ego and actor poses per step, final info). `blind` follows the route at a
+    constant speed, yielding to nobody (the driver a cut-in is timed against)."""
+    options = None if spot is None else {"spot": spot}
+    env.reset(seed=seed, options=options)
+    pilot = Autopilot()
+    trace = []
+    for _ in range(max_steps):
+        action = pilot(env)
+        if policy == "blind":
+            action[1] = np.clip(0.5 * (CRUISE_MS - env.snapshot.ego_speed_ms), -1.0, 1.0)
+        _, _, terminated, truncated, info = env.step(action)
+        snap = env.snapshot
+        trace.append(np.concatenate([snap.ego_xy, [snap.ego_yaw_rad], snap.actor_xy.ravel()]))
+        if terminated or truncated:
+            return trace, info
+    raise AssertionError(f"the episode did not end within {max_steps} steps")
+
+
+@pytest.fixture(scope="module")
+def cut_in_env():
+    env = make_scenario_env("cut_in", "grid_small", seed=0)
+    yield env
+    env.close()
+
+
+def test_names_match_the_registry():
+    assert tuple(SCENARIOS) == SCENARIO_NAMES
+    assert scenario_names(["all"]) == SCENARIO_NAMES
+    with pytest.raises(UserError, match="unknown scenario 'nope'"):
+        scenario_names(["nope"])
+    with pytest.raises(UserError, match="named twice"):
+        scenario_names(["cut_in", "cut_in"])
+
+
+def test_a_map_without_a_spot_is_refused(tmp_path):
+    road = tmp_path / "straight.xodr"
+    road.write_text(straight_road_xodr(length_m=300.0))
+    with pytest.raises(UserError, match="cannot host scenario 'cut_in'"):
+        make_scenario_env("cut_in", str(road))
+
+
+def test_cut_in_is_reproducible(cut_in_env):
+    first, info_a = drive(cut_in_env, seed=7, spot=None)
+    second, info_b = drive(cut_in_env, seed=7, spot=None)
+    assert info_a["scenario"] == info_b["scenario"]
+    assert len(first) == len(second)
+    assert all(np.array_equal(a, b) for a, b in zip(first, second, strict=True))
+    other, info_c = drive(cut_in_env, seed=8, spot=None)
+    assert info_c["scenario"]["spot"] != info_a["scenario"]["spot"] or len(other) != len(first)
+
+
+def test_cut_in_car_ends_a_few_metres_ahead_of_a_driver_that_does_not_yield(cut_in_env):
+    for spot in (0, 5):
+        _, info = drive(cut_in_env, seed=0, spot=spot, policy="blind")
+        outcome = info["scenario"]
+        assert outcome["released"] and outcome["event"], outcome
+        assert 0.0 < outcome["min_gap_m"] < 10.0, outcome  # merged in a few metres ahead of the bumper
+
+
+def test_autopilot_survives_cut_in_on_town02():
+    env = make_scenario_env("cut_in", str(shared_map_path("Town02")), seed=0)
+    try:
+        for spot in range(0, len(env.spots), 3):
+            _, info = drive(env, seed=spot, spot=spot)
+            assert info["termination"] == "route_end" and not bool(info["state"].collided), info
+            assert info["scenario"]["event"], info["scenario"]  # it yields, and the car merges ahead
+    finally:
+        env.close()
+
+
+def test_drive_cli_refuses_bad_scenario_input():
+    for argv, message in (
+        (["--scenario", "nope"], "unknown scenario 'nope'"),
+        (["--scenario", "cut_in", "--start", "1", "--goal", "2"], "drop --start, --goal"),
+    ):
+        done = subprocess.run(
+            [sys.executable, "-m", "vlmrl", "drive", *argv], capture_output=True, text=True, timeout=60
+        )
+        assert done.returncode == 2 and message in done.stderr, done.stderr
+        assert len(done.stderr.strip().splitlines()) == 1
+
+
+def test_drive_cli_runs_a_scenario():
+    done = subprocess.run(
+        [sys.executable, "-m", "vlmrl", "drive", "--scenario", "cut_in", "--seed", "3", "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stderr
+    result = json.loads(done.stdout)
+    assert result["summary"]["scenario"] == "cut_in" and result["summary"]["traffic"] == "empty"
+    (episode,) = result["episodes"]
+    assert episode["scenario"]["scenario"] == "cut_in" and episode["scenario"]["released"]

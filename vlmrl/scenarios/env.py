@@ -1,0 +1,86 @@
+"""ScenarioEnv: a DrivingEnv whose episodes are one scenario preset's, on the embedded simulator.
+
+Each episode drives the route through one of the preset's spots (`options={"spot": i}`, else one drawn
+from the env's seeded generator), with the preset's script run after every step; the episode ends as
+an evaluation episode does (route end, collision, stall). At the end, `info["scenario"]` holds the
+script's outcome (was the actor released, did the event happen).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from vlmrl.core.errors import UserError
+from vlmrl.envs.driving_env import DrivingEnv
+from vlmrl.scenarios.base import Scenario, Script, Spot
+from vlmrl.sim.world import SimWorld
+
+
+class ScenarioEnv(DrivingEnv):
+    """An eval-mode DrivingEnv on a SimWorld running one scenario preset."""
+
+    def __init__(self, world: SimWorld, scenario: Scenario, **kwargs: Any) -> None:
+        super().__init__(world, eval_mode=True, **kwargs)
+        self.sim = world
+        self.scenario = scenario
+        self.spots = scenario.spots(world.graph)
+        self.spot_index = 0
+        self._script: Script | None = None
+
+    @property
+    def spot(self) -> Spot:
+        """The spot of the current episode."""
+        return self.spots[self.spot_index]
+
+    def _first_route(self, options: dict) -> tuple[int, int]:
+        """The route of the chosen spot: options["spot"], else one drawn from the env's generator."""
+        if "route" in options or "route_index" in options:
+            raise UserError(
+                f"scenario {self.scenario.name!r} drives its own routes: pick one with options['spot']"
+            )
+        index = options.get("spot")
+        if index is None:
+            index = int(self.np_random.integers(len(self.spots)))
+        if not 0 <= int(index) < len(self.spots):
+            raise UserError(
+                f"scenario spot {index} out of range: {self.scenario.name!r} has 0..{len(self.spots) - 1} "
+                f"on map {self.graph.name!r}"
+            )
+        self.spot_index = int(index)
+        return self.spot.start, self.spot.goal
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """An episode at a spot: the env's reset, then the preset's script starts."""
+        obs, info = super().reset(seed=seed, options=options)
+        self._script = self.scenario.start(self, self.spot)
+        return obs, info
+
+    def step(self, action):
+        """The env's step, then the script's; the outcome in info["scenario"] once the episode ends."""
+        obs, reward, terminated, truncated, info = super().step(action)
+        assert self._script is not None  # reset() started it
+        self._script.update(self)
+        if terminated or truncated:
+            info["scenario"] = self.outcome()
+        return obs, reward, terminated, truncated, info
+
+    def outcome(self) -> dict[str, Any]:
+        """The current episode's scenario name, spot and script outcome (JSON-ready)."""
+        if self._script is None:
+            raise RuntimeError("call reset() before reading the scenario's outcome")
+        return {"scenario": self.scenario.name, "spot": self.spot_index, **self._script.outcome()}
+
+    def route_position(self, xy: np.ndarray, near_m: float, reach_m: float) -> tuple[float, float]:
+        """(m along the ego's route, lateral distance m) of a point, projected onto the route's waypoints
+        within reach_m of near_m metres along it (for where a scripted actor is relative to the ego)."""
+        plan = self.route
+        step = np.linalg.norm(np.diff(plan.waypoints, axis=0), axis=1)
+        along = np.concatenate([[0.0], np.cumsum(step)])
+        window = np.flatnonzero(np.abs(along - near_m) <= reach_m)
+        if not window.size:
+            return float("nan"), float("inf")
+        distance = np.linalg.norm(plan.waypoints[window] - np.asarray(xy)[None, :], axis=1)
+        best = int(np.argmin(distance))
+        return float(along[window[best]]), float(distance[best])

@@ -1,0 +1,39 @@
+"""The presets by name, and the env that runs one of them."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from vlmrl.maps import load_map
+from vlmrl.scenarios import SCENARIO_NAMES, check_scenario_name
+from vlmrl.scenarios.base import Scenario
+from vlmrl.scenarios.cut_in import CutIn
+from vlmrl.scenarios.env import ScenarioEnv
+from vlmrl.sim.world import SimWorld
+
+SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (CutIn,)}
+assert tuple(SCENARIOS) == SCENARIO_NAMES, "vlmrl.scenarios.SCENARIO_NAMES must list the registry"
+
+
+def get_scenario(name: str) -> Scenario:
+    """A fresh instance of the preset `name` (UserError listing the presets if unknown)."""
+    check_scenario_name(name)
+    return SCENARIOS[name]()
+
+
+def make_scenario_env(
+    name: str,
+    map: str | None = None,
+    *,
+    traffic: str | int | None = None,
+    seed: int | None = 0,
+    **env_kwargs: Any,
+) -> ScenarioEnv:
+    """A ScenarioEnv for preset `name` on `map` (default: the preset's town) with the preset's background
+    traffic unless `traffic` is given; UserError when the map cannot host it."""
+    scenario = get_scenario(name)
+    graph = load_map(map or scenario.default_map)
+    world = SimWorld(graph, seed=seed if seed is not None else 0, **scenario.world_options)
+    return ScenarioEnv(
+        world, scenario, traffic=scenario.traffic if traffic is None else traffic, seed=seed, **env_kwargs
+    )

@@ -136,16 +136,18 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from vlmrl.core.state import CollisionKind
+    from vlmrl.envs.driving_env import DrivingEnv
     from vlmrl.envs.video import VideoWriter
     from vlmrl.render.panel import video_panel
     from vlmrl.worlds import make_env
 
+    env: DrivingEnv
     if args.scenario is not None:
         from vlmrl.scenarios.registry import make_scenario_env
 
         env = make_scenario_env(args.scenario, args.map, traffic=args.traffic, seed=args.seed)
     else:
-        map_name = args.map or checkpoint.config.env.map
+        map_name = args.map if checkpoint is None else args.map or checkpoint.config.env.map
         env = make_env(
             map_name, args.traffic or "regular", eval_mode=True, seed=args.seed, routes=args.routes
         )

@@ -16,6 +16,7 @@ import yaml
 from pydantic import (
     AfterValidator,
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     StringConstraints,
@@ -36,6 +37,11 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 MAX_SEED = 2**31 - 1
 # The offline model the shipped configs use (vlm.sandbox's name; this layer cannot import it).
 DEFAULT_VLM_MODEL = "vlmrl-sandbox"
+# The most walkers env.pedestrians may ask for (a town's sidewalks hold a few hundred at walking spacing).
+MAX_PEDESTRIANS = 1000
+# env.traffic_lights: off (every light green, the paper's setting), observe (drawn and counted), obey (also ends).
+TRAFFIC_LIGHT_MODES = ("off", "observe", "obey")
+TrafficLightMode = Literal[TRAFFIC_LIGHT_MODES]  # type: ignore[valid-type]
 
 
 def _not_blank(text: str) -> str:
@@ -85,12 +91,27 @@ class Section(BaseModel):
     model_config = ConfigDict(extra="forbid", validate_assignment=True, allow_inf_nan=False)
 
 
+def _light_mode(value: Any) -> Any:
+    """YAML reads a bare `off` (or `on`) as a boolean: it was the word, not a boolean."""
+    if isinstance(value, bool):
+        return "on" if value else "off"
+    return value
+
+
 class EnvConfig(Section):
-    """Which world, which town, how much traffic."""
+    """Which world, which town, how much traffic, whether lights matter, how many walkers."""
 
     world: Literal["sim", "carla"] = "sim"
     map: NonBlank = Field("grid_small", description="a shipped town's name or a path to an .xodr file")
     traffic: TrafficDensity = "regular"
+    traffic_lights: Annotated[TrafficLightMode, BeforeValidator(_light_mode)] = Field(
+        "off",
+        description="off: every light green, as in the paper; observe: lights cycle, their stop lines are "
+        "drawn in the BEV and red-light infractions counted; obey: also ends the episode on one",
+    )
+    pedestrians: int = Field(
+        0, ge=0, le=MAX_PEDESTRIANS, description="walkers on the sidewalks (0: none, as in the paper)"
+    )
 
 
 class CarlaConfig(Section):

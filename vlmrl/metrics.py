@@ -132,8 +132,11 @@ OFF_ROUTE_LANES_M = 3.0  # metres driven farther than this from the route's lane
 ROUTE_DEVIATION_M = 30.0  # leaderboard 1.0: farther than this from the route ends the route
 
 # Infraction penalty coefficients of CARLA Leaderboard 1.0, as published in carla-simulator/leaderboard
-# (leaderboard/utils/statistics_manager.py, commit e4f85712d8c6a400846649dca4000e0597cbe20e). Earlier
-# 2020 revisions of that file used 0.80/0.70/0.50/0.90/0.95; leaderboard 2.x changed the rules again.
+# (leaderboard/utils/statistics_manager.py, commit e4f85712d8c6a400846649dca4000e0597cbe20e: collision
+# with a pedestrian 0.50, with a vehicle 0.60, with the static layout 0.65, running a red light 0.70, a
+# stop sign 0.80). Earlier 2020 revisions of that file used 0.80/0.70/0.50/0.90/0.95; leaderboard 2.x
+# changed the rules again. A pedestrian hit is measured with env.pedestrians > 0, a red light with
+# env.traffic_lights observe or obey (the embedded simulator has no stop signs).
 LEADERBOARD_VERSION = (
     "CARLA Leaderboard 1.0 (carla-simulator/leaderboard leaderboard/utils/statistics_manager.py, "
     "commit e4f85712d8c6a400846649dca4000e0597cbe20e)"
@@ -152,6 +155,7 @@ ROUTE_DEVIATION = (
     "route_deviation"  # the evaluation's own end (not an env termination): see ROUTE_DEVIATION_M
 )
 COLLISION_INFRACTIONS = {
+    CollisionKind.PEDESTRIAN: "collisions_pedestrian",
     CollisionKind.VEHICLE: "collisions_vehicle",
     CollisionKind.STATIC: "collisions_layout",
 }
@@ -161,6 +165,7 @@ ENDING_INFRACTIONS = {
     Termination.TIME_LIMIT.name.lower(): "route_timeout",
     Termination.DISTANCE.name.lower(): "route_timeout",
 }
+RED_LIGHT = "red_light"  # the infraction of running a red light (each light once per episode)
 ROUTE_METRIC_NAMES = (
     "SR",
     "RC",
@@ -199,11 +204,12 @@ class RouteEpisode:
     distance_m: float
     average_speed_kmh: float
     collided: bool
-    collision_kind: str | None  # "vehicle" or "static" (kerb, obstacle, leaving the drivable area)
+    collision_kind: str | None  # "vehicle", "pedestrian" or "static" (kerb, obstacle, leaving the road)
     collision_speed_kmh: float  # 0 without a collision
     collision_step: int | None  # the episode step of the first collision
     off_route_m: float  # metres driven farther than OFF_ROUTE_LANES_M from the route's lane centre
     infractions: list[str] = field(default_factory=list)  # leaderboard kinds, in the order they happened
+    red_lights_run: int = 0  # red lights the ego ran (each light once), with env.traffic_lights on
 
     def to_dict(self) -> dict:
         """The record as a plain dict (eval.json's `records`)."""
@@ -234,10 +240,13 @@ def driving_score(completion: float, infractions: list[str], outside_fraction: f
     return route_completion(completion) * infraction_penalty(infractions, outside_fraction)
 
 
-def episode_infractions(collision_kind: int | None, termination: str, off_route_m: float) -> list[str]:
-    """The leaderboard infractions of one episode: its collision, driving outside the route's lanes,
-    and what ended it early (blocked, timed out, deviated)."""
-    found = []
+def episode_infractions(
+    collision_kind: int | None, termination: str, off_route_m: float, red_lights: int = 0
+) -> list[str]:
+    """The leaderboard infractions of one episode in the order they happened: the red lights it ran
+    (a collision ends the episode, so they came first), its collision, driving outside the route's
+    lanes, and what ended it early (blocked, timed out, deviated)."""
+    found = [RED_LIGHT] * red_lights
     if collision_kind is not None and CollisionKind(collision_kind) != CollisionKind.NONE:
         found.append(COLLISION_INFRACTIONS[CollisionKind(collision_kind)])
     if off_route_m > 0.0:
@@ -255,11 +264,14 @@ class RouteEpisodeAccumulator:
         self.speed_sum = 0.0
         self.off_route_m = 0.0
         self.collision: tuple[int, float, int] | None = None  # kind, speed km/h, step of the first one
+        self.red_lights_run = 0
         self.state: DrivingState | None = None
 
-    def step(self, state: DrivingState) -> None:
-        """Add one step of the evaluation episode."""
+    def step(self, state: DrivingState, red_lights_run: int = 0) -> None:
+        """Add one step of the evaluation episode; `red_lights_run` is the env's count so far in the
+        episode (its info["red_lights_run"], 0 with traffic lights off)."""
         self.steps += 1
+        self.red_lights_run = max(self.red_lights_run, int(red_lights_run))
         self.speed_sum += float(state.speed_kmh)
         if abs(float(state.lateral_offset_m)) > OFF_ROUTE_LANES_M:
             self.off_route_m += float(state.distance_step_m)
@@ -285,7 +297,8 @@ class RouteEpisodeAccumulator:
             collision_speed_kmh=speed,
             collision_step=step,
             off_route_m=self.off_route_m,
-            infractions=episode_infractions(kind, termination, self.off_route_m),
+            infractions=episode_infractions(kind, termination, self.off_route_m, self.red_lights_run),
+            red_lights_run=self.red_lights_run,
         )
 
 
@@ -302,11 +315,16 @@ def episode_penalty(record: RouteEpisode) -> float:
     )
 
 
+def infraction_counts(records: list[RouteEpisode]) -> dict[str, int]:
+    """How many infractions of each kind `records` hold (red lights and pedestrian hits among them)."""
+    return {kind: sum(r.infractions.count(kind) for r in records) for kind in INFRACTION_KINDS}
+
+
 def infractions_per_km(records: list[RouteEpisode]) -> dict[str, float]:
     """Infractions of each kind (and `total`) per km of route driven, pooled over `records`; the
     route km of an episode are route completion x route length, floored at 1 m (leaderboard 1.0)."""
     km = sum(max(r.route_completion * r.route_length_m / 1000.0, MIN_DISTANCE_KM) for r in records)
-    counts = {kind: sum(r.infractions.count(kind) for r in records) for kind in INFRACTION_KINDS}
+    counts = infraction_counts(records)
     rates = {kind: count / km if records else float("nan") for kind, count in counts.items()}
     rates["total"] = sum(counts.values()) / km if records else float("nan")
     return rates
@@ -339,7 +357,12 @@ def summarize_routes(records: list[RouteEpisode]) -> dict[str, Any]:
     """The evaluation metrics over `records` (NaN where undefined): see the module docstring."""
     if not records:
         nan = dict.fromkeys(ROUTE_METRIC_NAMES, float("nan"))
-        return {"episodes": 0, **nan, "infractions_per_km": infractions_per_km([])}
+        return {
+            "episodes": 0,
+            **nan,
+            "infractions_per_km": infractions_per_km([]),
+            "infraction_counts": infraction_counts([]),
+        }
     collided = np.array([r.collided for r in records], dtype=float)
     distance_km = np.array([r.distance_m for r in records]) / 1000.0
     steps = np.array([r.steps for r in records], dtype=float)
@@ -362,6 +385,7 @@ def summarize_routes(records: list[RouteEpisode]) -> dict[str, Any]:
         "arrival_rate": float(arrived.mean()),
         "strict_success_rate": float(clean.mean()),
         "infractions_per_km": infractions_per_km(records),
+        "infraction_counts": infraction_counts(records),
     }
 
 

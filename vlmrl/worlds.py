@@ -1,7 +1,9 @@
 """The composition root: builds a World and a DrivingEnv by name (the only room that knows every world).
 
 `make_env` is the entry point of the gymnasium id `vlmrl/Driving-v0` (registered on `import vlmrl`):
-`gymnasium.make("vlmrl/Driving-v0", map="Town02.xodr", traffic="regular", eval_mode=False, seed=0)`.
+`gymnasium.make("vlmrl/Driving-v0", map="Town02.xodr", traffic="regular", eval_mode=False, seed=0)`;
+`traffic_lights="observe"|"obey"` makes the embedded simulator cycle its lights (its background traffic
+then obeys them), `pedestrians=N` puts N walkers on the sidewalks (the env asks the world for them).
 With `world="carla"`, `world_kwargs` may hold `carla` (a CarlaConfig: server, ports, frame source) and
 `rank` (which parallel env, for its ports); `validation_carla` is the server validation uses beside them.
 """
@@ -12,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from vlmrl.config import CarlaConfig, EnvConfig
+from vlmrl.config import TRAFFIC_LIGHT_MODES, CarlaConfig, EnvConfig
 from vlmrl.core.errors import UserError
 from vlmrl.core.world import World
 from vlmrl.envs.driving_env import DrivingEnv
@@ -111,21 +113,38 @@ def make_env(
     traffic: str | int = "regular",
     *,
     world: str = "sim",
+    traffic_lights: str = "off",
+    pedestrians: int = 0,
     eval_mode: bool = False,
     seed: int | None = None,
     render_mode: str | None = None,
     world_kwargs: dict[str, Any] | None = None,
     **env_kwargs: Any,
 ) -> DrivingEnv:
-    """A DrivingEnv on a fresh world: `map` is a shipped town's name or an .xodr path (default: the config's)."""
+    """A DrivingEnv on a fresh world: `map` is a shipped town's name or an .xodr path (default: the config's);
+    `traffic_lights` (off|observe|obey) and `pedestrians` as env.traffic_lights and env.pedestrians."""
+    if traffic_lights not in TRAFFIC_LIGHT_MODES:
+        raise UserError(
+            f"unknown traffic_lights {traffic_lights!r}: use one of {', '.join(TRAFFIC_LIGHT_MODES)}"
+        )
     map_source = map or EnvConfig.model_fields["map"].default
-    built = make_world(world, map_source, seed=seed if seed is not None else 0, **(world_kwargs or {}))
+    world_kwargs = dict(world_kwargs or {})
+    if world == "sim" and traffic_lights != "off":  # CARLA's own lights always cycle
+        world_kwargs["traffic_lights"] = True
+    built = make_world(world, map_source, seed=seed if seed is not None else 0, **world_kwargs)
     env_class = DrivingEnv
     if getattr(built, "frame_source", "bev") == "camera":
         env_class = CameraFrameEnv
     try:
         return env_class(
-            built, traffic=traffic, eval_mode=eval_mode, seed=seed, render_mode=render_mode, **env_kwargs
+            built,
+            traffic=traffic,
+            traffic_lights=traffic_lights,
+            pedestrians=pedestrians,
+            eval_mode=eval_mode,
+            seed=seed,
+            render_mode=render_mode,
+            **env_kwargs,
         )
     except BaseException:
         built.close()  # a CARLA world holds actors and maybe a server: never leak them

@@ -4,7 +4,10 @@ It reads the env's route and world snapshot (not the observation), so it is a pr
 tests, demos and baselines. Speed: IDM toward a cruise speed lowered ahead of curves, following the
 nearest vehicle on the route ahead. Junctions: the ego waits at the entry while a vehicle stands on, or
 approaches, a connector whose path conflicts with the ego's (the embedded traffic grants crossings
-first come, first served and never stops a vehicle already granted), then goes.
+first come, first served and never stops a vehicle already granted), then goes. Traffic lights (the
+snapshot's signals; all green when a world does not simulate them): it stops at the stop line of a red
+light, and of a yellow one it can still stop for comfortably, and goes on green. Walkers: one standing
+in its path ahead, or about to step into it within WALKER_HORIZON_S, is a standing obstacle to stop behind.
 """
 
 from __future__ import annotations
@@ -15,13 +18,14 @@ import numpy as np
 
 from vlmrl.core.geometry import wrap_angle
 from vlmrl.core.graph import LaneGraph
-from vlmrl.core.world import EgoParams
+from vlmrl.core.world import EgoParams, SignalState
 from vlmrl.envs.route import RouteTracker
 from vlmrl.maps import RoutePlan
 
 CURVE_WINDOW_M = 2.0
 CROSSING_CLEARANCE_M = 3.0  # paths closer than this cross (two half widths plus a margin)
 QUEUE_HEAD_M = 8.0  # a stopped vehicle this close to a conflicting junction may be granted any moment
+WALKER_HORIZON_S = 1.5  # a walker's position this far ahead (straight on at its speed) counts as in the path
 
 
 @dataclass(frozen=True)
@@ -46,6 +50,8 @@ class AutopilotParams:
     queue_patience_s: float = (
         8.0  # after waiting this long, vehicles standing at other entries no longer hold it
     )
+    yellow_stop_decel_ms2: float = 3.5  # it stops for a yellow light when it can with at most this braking
+    walker_margin_m: float = 0.8  # extra half-width of the ego's corridor when looking for walkers in it
 
 
 class Autopilot:
@@ -91,6 +97,8 @@ class Autopilot:
             self._conflict[graph.conflicts[:, 0], graph.conflicts[:, 1]] = True
             self._conflict[graph.conflicts[:, 1], graph.conflicts[:, 0]] = True
         self._is_connector = np.asarray(graph.lane_junction) >= 0
+        self._lane_signal = np.full(n, -1, dtype=np.int64)  # the light governing entry to each lane, -1: none
+        self._lane_signal[graph.signal_lanes[:, 1]] = graph.signal_lanes[:, 0]
 
     def _prepare_route(self, plan: RoutePlan) -> None:
         """Curve speed limit and connector entries along the new route."""
@@ -117,6 +125,11 @@ class Autopilot:
                 last += 1
             lanes = np.unique(plan.lanes[first : last + 1])
             self._crossings.append((float(s[first]), float(s[last]), lanes, xy[first : last + 1]))
+        self._lights = [  # (route s of the stop line, signal index) of each junction entry a light governs
+            (float(s[first]), int(self._lane_signal[plan.lanes[first]]))
+            for first in entries
+            if self._lane_signal[plan.lanes[first]] >= 0
+        ]
 
     # ------------------------------------------------------------------ steering
     def _steer(
@@ -152,10 +165,13 @@ class Autopilot:
         reachable = np.sqrt(self._curve_speed[window] ** 2 + 2.0 * p.idm_decel_ms2 * (s[window] - progress_m))
         desired = float(min(reachable.min(), p.cruise_kmh / 3.6)) if window.any() else p.cruise_kmh / 3.6
         gap, lead_speed = self._leader(snap, progress_m, window)
-        line = self._stop_line(snap, progress_m)
+        walker_gap = self._walker_gap(snap, progress_m, window)
+        if walker_gap < gap:
+            gap, lead_speed = walker_gap, 0.0
         half_length = float(snap.ego_extent[0])
-        if line is not None and line - half_length < gap:
-            gap, lead_speed = line - half_length, 0.0
+        for line in (self._stop_line(snap, progress_m), self._light_line(snap, progress_m, speed)):
+            if line is not None and line - half_length < gap:
+                gap, lead_speed = line - half_length, 0.0
         free = 1.0 - (speed / max(desired, 0.1)) ** 4
         if not np.isfinite(gap):
             return p.idm_accel_ms2 * free
@@ -194,6 +210,48 @@ class Autopilot:
         yaw_rel = np.asarray(snap.actor_yaw_rad)[idx[k]] - self._plan.yaw_rad[window][closest[k]]
         lead_speed = max(float(np.asarray(snap.actor_speed_ms)[idx[k]] * np.cos(yaw_rel)), 0.0)
         return max(float(gaps[k]), 0.0), lead_speed
+
+    def _walker_gap(self, snap, progress_m: float, window: np.ndarray) -> float:
+        """Bumper gap (m, along the route) to the nearest walker in the ego's path ahead, now or within
+        WALKER_HORIZON_S at its speed; inf when there is none."""
+        if len(snap.walker_ids) == 0 or not window.any():
+            return np.inf
+        assert self._plan is not None  # set by __call__ before any step
+        xy = np.asarray(snap.walker_xy, dtype=np.float64)
+        yaw = np.asarray(snap.walker_yaw_rad, dtype=np.float64)
+        reach = WALKER_HORIZON_S * np.asarray(snap.walker_speed_ms, dtype=np.float64)
+        later = xy + reach[:, None] * np.stack([np.cos(yaw), np.sin(yaw)], axis=1)
+        extent = np.asarray(snap.walker_extent, dtype=np.float64)
+        route, route_s = self._plan.waypoints[window], self._route_s[window]
+        corridor = float(snap.ego_extent[1]) + extent[:, 1] + self.params.walker_margin_m
+        gap = np.inf
+        for where in (xy, later):
+            dist = np.linalg.norm(where[:, None, :] - route[None, :, :], axis=2)  # (W, K)
+            closest = np.argmin(dist, axis=1)
+            ahead = route_s[closest]
+            inside = (dist[np.arange(len(where)), closest] < corridor) & (ahead > progress_m)
+            if inside.any():
+                gaps = ahead[inside] - progress_m - extent[inside, 0] - float(snap.ego_extent[0])
+                gap = min(gap, max(float(gaps.min()), 0.0))
+        return gap
+
+    def _light_line(self, snap, progress_m: float, speed: float) -> float | None:
+        """Route distance from the ego's centre to the stop line of the next light ahead when it must stop
+        there (red; yellow while it can stop with yellow_stop_decel_ms2), or None."""
+        p = self.params
+        front = progress_m + float(snap.ego_extent[0])
+        for start, signal in self._lights:
+            if front > start - 0.5:  # at or past this line: committed
+                continue
+            if start - front > p.look_ahead_m:
+                return None
+            state = int(snap.signals[signal])
+            room = start - front - p.stop_line_margin_m
+            can_stop = speed * speed <= 2.0 * p.yellow_stop_decel_ms2 * max(room, 0.0)
+            if state == SignalState.RED or (state == SignalState.YELLOW and can_stop):
+                return start - progress_m - p.stop_line_margin_m
+            return None
+        return None
 
     def _stop_line(self, snap, progress_m: float) -> float | None:
         """Route distance from the ego's centre to the next junction entry it must wait at, or None."""

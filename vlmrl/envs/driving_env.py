@@ -11,6 +11,14 @@ leaving the drivable area); more than 3 m from the route's lane centre (training
 the route's end (evaluation). Success = the final waypoint reached within 5 m. Reaching the distance
 budget is a truncation (the task has no natural end there), every other end is a termination.
 
+Traffic lights (`traffic_lights`): `off` (default, the paper's setting: the agent does not consider
+lights, the world keeps every light green); `observe` (the world cycles its lights, the BEV gains a
+stop-line channel, and each red light the ego runs is counted once per episode in `info["red_lights_run"]`,
+see `envs.lights`); `obey` (also ends the episode with Termination.RED_LIGHT on the first one).
+Pedestrians (`pedestrians` N > 0): N walkers in the world (`World.set_pedestrians`), a pedestrian BEV
+channel and walkers in the VLM frame; hitting one is a collision of kind PEDESTRIAN (it ends the
+episode like any collision and outranks a vehicle hit on the same step).
+
 Actions: (steer, throttle/brake) in [-1, 1]^2, values outside are clipped to the box; a NaN or
 infinite action raises ValueError before anything moves (it would silently corrupt the world).
 The env's own reward is `reward_fn(state)` when given, else 0: rewards are computed from
@@ -18,7 +26,8 @@ The env's own reward is `reward_fn(state)` when given, else 0: rewards are compu
 
 Public surface beyond gymnasium's (for the autopilot, `vlmrl drive`, evaluators and benchmarks), all
 read-only: `world`, `graph`, `snapshot` (the last WorldSnapshot), `route` (the RoutePlan being
-driven), `route_pair` (its spawn indices), `route_tracker` (progress along it), `vlm_frame()`.
+driven), `route_pair` (its spawn indices), `route_tracker` (progress along it), `red_lights_run` (the
+lights run red in the episode), `vlm_frame()`.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from vlmrl.config import TRAFFIC_LIGHT_MODES
 from vlmrl.core.errors import UserError
 from vlmrl.core.geometry import box_corners, to_ego_frame, wrap_angle
 from vlmrl.core.graph import LaneGraph
@@ -38,10 +48,18 @@ from vlmrl.core.state import CollisionKind, DrivingState, Termination
 from vlmrl.core.vocabulary import traffic_count
 from vlmrl.core.world import VehicleControl, World, WorldSnapshot
 from vlmrl.envs.eval_routes import eval_routes
+from vlmrl.envs.lights import RedLightMonitor
 from vlmrl.envs.route import N_WAYPOINTS, RouteTracker
 from vlmrl.envs.spaces import action_space, observation_space, state_vector, waypoint_array
 from vlmrl.maps import RoutePlan, plan_route
-from vlmrl.render.bev import BEV_SPEC, HISTORY_STEPS, ROUTE_BEHIND_POINTS, BevRenderer, VehicleHistory
+from vlmrl.render.bev import (
+    BEV_SPEC,
+    HISTORY_STEPS,
+    ROUTE_BEHIND_POINTS,
+    BevRenderer,
+    VehicleHistory,
+    Walkers,
+)
 from vlmrl.render.frame import FRAME_SPEC, FrameRenderer
 from vlmrl.render.geometry import ViewSpec
 
@@ -50,6 +68,8 @@ ROUTE_ATTEMPTS = 50
 LATERAL_HISTORY = 30
 FRONT_DISTANCE_CAP_M = 20.0
 ROUTE_DRAW_AHEAD = 80  # waypoints ahead passed to the BEV (more than its reach)
+# The order in which one step's collisions are reported: the gravest first (leaderboard penalties).
+COLLISION_PRIORITY = (CollisionKind.PEDESTRIAN, CollisionKind.VEHICLE)
 
 
 def population_std(values) -> float:
@@ -80,6 +100,8 @@ class DrivingEnv(gym.Env):
         world: World,
         *,
         traffic: str | int = "regular",
+        traffic_lights: str = "off",
+        pedestrians: int = 0,
         eval_mode: bool = False,
         routes: str | None = None,
         seed: int | None = None,
@@ -98,11 +120,19 @@ class DrivingEnv(gym.Env):
         """`bev_renderer` replaces the default rasteriser for `bev_spec` (to change or instrument the BEV)."""
         if render_mode not in (None, "rgb_array"):
             raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or leave it unset")
+        if traffic_lights not in TRAFFIC_LIGHT_MODES:
+            raise UserError(
+                f"unknown traffic_lights {traffic_lights!r}: use one of {', '.join(TRAFFIC_LIGHT_MODES)}"
+            )
+        if isinstance(pedestrians, bool) or not isinstance(pedestrians, int) or pedestrians < 0:
+            raise UserError(f"pedestrians must be a whole number >= 0, got {pedestrians!r}")
         routes = routes or ("eval" if eval_mode else "random")
         if routes not in ("eval", "random"):
             raise UserError(f"unknown route source {routes!r}: use 'eval' or 'random'")
         self.world = world
         self.n_vehicles = traffic_count(traffic)
+        self.traffic_lights = traffic_lights
+        self.n_pedestrians = pedestrians
         self.eval_mode = eval_mode
         self.route_source = routes
         self.render_mode = render_mode
@@ -113,7 +143,10 @@ class DrivingEnv(gym.Env):
         self.stall_steps = int(round(stall_time_s / world.dt))
         self.success_radius_m = success_radius_m
         self.reward_fn = reward_fn
-        self._bev = bev_renderer or BevRenderer(world.graph, bev_spec)
+        self._bev = bev_renderer or BevRenderer(
+            world.graph, bev_spec, stop_lines=traffic_lights != "off", pedestrians=pedestrians > 0
+        )
+        self._red_lights = RedLightMonitor(world.graph) if traffic_lights != "off" else None
         self._frame_renderer = FrameRenderer(world.graph, frame_spec)
         self._history = VehicleHistory()
         self.action_space = action_space()
@@ -125,6 +158,7 @@ class DrivingEnv(gym.Env):
         self._pending_seed = seed  # used by the first reset() that is given no seed
         self._eval_cursor = 0
         self._world_traffic: int | None = None
+        self._world_pedestrians = 0  # a world starts without walkers
         self._snapshot: WorldSnapshot | None = None
         self._tracker: RouteTracker | None = None
         self._plan: RoutePlan | None = None
@@ -175,6 +209,9 @@ class DrivingEnv(gym.Env):
         if self._world_traffic != self.n_vehicles:  # before reset, which (re)spawns the traffic from its seed
             self.world.set_traffic(self.n_vehicles)
             self._world_traffic = self.n_vehicles
+        if self._world_pedestrians != self.n_pedestrians:
+            self.world.set_pedestrians(self.n_pedestrians)
+            self._world_pedestrians = self.n_pedestrians
         self.world.reset(int(self.np_random.integers(2**31 - 1)))
         start, goal = self._first_route(options)
         self._start_route(plan_route(self.graph, start, goal), (start, goal))
@@ -190,6 +227,9 @@ class DrivingEnv(gym.Env):
         self._steer_sum = 0.0
         self._steer_sq_sum = 0.0
         self._prev_xy = np.array(snap.ego_xy, dtype=np.float64)
+        self._red_lights_run: list[int] = []
+        if self._red_lights is not None:
+            self._red_lights.reset(self._prev_xy, float(snap.ego_yaw_rad), float(snap.ego_extent[0]))
         self._record(snap)
         self.state = self._driving_state(0.0, None, False, Termination.NONE, False)
         return self._observation(), self._info(done=False)
@@ -261,9 +301,16 @@ class DrivingEnv(gym.Env):
             ended = Termination(int(self.state.termination)).name.lower()
             raise gym.error.ResetNeeded(f"the episode has ended ({ended}): call reset() before step()")
         distance_step, collision = self._advance(steer_pedal)
+        ran_red = self._check_red_lights()
         speed_kmh = 3.6 * float(self.snapshot.ego_speed_ms)
         self._stalled_steps = self._stalled_steps + 1 if speed_kmh < self.stall_speed_kmh else 0
         termination = self._termination(collision, speed_kmh)
+        if (
+            ran_red
+            and self.traffic_lights == "obey"
+            and termination in (Termination.NONE, Termination.DISTANCE)
+        ):
+            termination = Termination.RED_LIGHT
         tracker = self.route_tracker
         success = tracker.finished and tracker.projection.distance_to_end_m <= self.success_radius_m
         chained = None
@@ -296,6 +343,25 @@ class DrivingEnv(gym.Env):
         self._record(snap)
         return distance_step, collision
 
+    def _check_red_lights(self) -> bool:
+        """Whether the ego ran a red light on this step not yet counted in the episode (lights off: never)."""
+        if self._red_lights is None:
+            return False
+        snap = self.snapshot
+        new = self._red_lights.update(
+            np.asarray(snap.ego_xy, dtype=np.float64),
+            float(snap.ego_yaw_rad),
+            float(snap.ego_extent[0]),
+            snap.signals,
+        )
+        self._red_lights_run.extend(new)
+        return bool(new)
+
+    @property
+    def red_lights_run(self) -> list[int]:
+        """The lights (signal indices) the ego ran red in this episode, in order; empty with lights off."""
+        return list(self._red_lights_run)
+
     def _termination(self, collision: tuple[int, float] | None, speed_kmh: float) -> Termination:
         """Why the episode ends on this step, the first of the paper's reasons that holds; NONE while it goes on."""
         if collision is not None:
@@ -327,11 +393,12 @@ class DrivingEnv(gym.Env):
         return termination == Termination.DISTANCE
 
     def _ego_collision(self, snap: WorldSnapshot) -> tuple[int, float] | None:
-        """(CollisionKind, ego speed km/h) of this step's collision, vehicle hits first; off-road counts as STATIC."""
+        """(CollisionKind, ego speed km/h) of this step's collision, pedestrian then vehicle hits first;
+        off-road counts as STATIC."""
         events = list(snap.collisions)
         if events:
-            vehicle = [e for e in events if int(e.other_kind) == CollisionKind.VEHICLE]
-            event = (vehicle or events)[0]
+            ranked = [e for kind in COLLISION_PRIORITY for e in events if int(e.other_kind) == kind]
+            event = (ranked or events)[0]
             return int(event.other_kind), float(event.speed_kmh)
         if snap.off_road:
             return int(CollisionKind.STATIC), 3.6 * float(snap.ego_speed_ms)
@@ -393,13 +460,18 @@ class DrivingEnv(gym.Env):
         )
 
     def _front_distance(self, snap: WorldSnapshot) -> float:
-        """Free distance ahead of the ego's front along its heading to the nearest vehicle in its corridor (<= 20 m)."""
-        if len(snap.actor_xy) == 0:
+        """Free distance ahead of the ego's front along its heading to the nearest vehicle (or walker) in its
+        corridor (<= 20 m)."""
+        xy, extent = snap.actor_xy, snap.actor_extent
+        if len(snap.walker_ids):
+            xy = np.concatenate([np.reshape(xy, (-1, 2)), snap.walker_xy])
+            extent = np.concatenate([np.reshape(extent, (-1, 2)), snap.walker_extent])
+        if len(xy) == 0:
             return FRONT_DISTANCE_CAP_M
         local = to_ego_frame(
-            np.asarray(snap.actor_xy, dtype=np.float64), np.asarray(snap.ego_xy), float(snap.ego_yaw_rad)
+            np.asarray(xy, dtype=np.float64), np.asarray(snap.ego_xy), float(snap.ego_yaw_rad)
         )
-        extent = np.asarray(snap.actor_extent, dtype=np.float64)
+        extent = np.asarray(extent, dtype=np.float64)
         reach = np.max(extent, axis=1)
         ego_half_length, ego_half_width = (float(v) for v in snap.ego_extent)
         in_corridor = (np.abs(local[:, 1]) < ego_half_width + reach) & (local[:, 0] > 0)
@@ -419,6 +491,8 @@ class DrivingEnv(gym.Env):
             self._ego_corners,
             self.route_tracker.window(ROUTE_BEHIND_POINTS, ROUTE_DRAW_AHEAD),
             vehicles,
+            signal_states=snap.signals if self.traffic_lights != "off" else None,
+            walkers=self._walkers(snap),
         )
         control = snap.ego_control
         return {
@@ -429,8 +503,17 @@ class DrivingEnv(gym.Env):
             "waypoints": waypoint_array(to_ego_frame(self.route_tracker.ahead(N_WAYPOINTS), ego_xy, yaw)),
         }
 
+    @staticmethod
+    def _walkers(snap: WorldSnapshot) -> Walkers | None:
+        """The snapshot's walkers for the renderers, None when it has none."""
+        if len(snap.walker_ids) == 0:
+            return None
+        return Walkers(snap.walker_xy, snap.walker_yaw_rad, snap.walker_extent)
+
     def _info(self, done: bool) -> dict[str, Any]:
         info: dict[str, Any] = {"state": self.state}
+        if self._red_lights is not None:
+            info["red_lights_run"] = len(self._red_lights_run)
         if done:
             info["is_success"] = bool(self.state.success)
             info["termination"] = Termination(int(self.state.termination)).name.lower()
@@ -448,6 +531,7 @@ class DrivingEnv(gym.Env):
                 self._actor_corners,
                 float(snap.ego_speed_ms),
                 np.asarray(snap.actor_speed_ms, dtype=np.float64),
+                walkers=self._walkers(snap),
             )
         return self._frame
 

@@ -8,6 +8,11 @@ farther than 30 m from its route (leaderboard 1.0's route deviation) or, if aske
 `max_steps`. Episodes are independent, so `jobs` worker processes give the same records as one, in
 the same order.
 
+Traffic lights and walkers (`EvalSettings.traffic_lights`, `pedestrians`, as env.traffic_lights and
+env.pedestrians): with lights on, each red light run is a `red_light` infraction (penalty 0.70; `obey`
+also ends the episode), with walkers a pedestrian hit is `collisions_pedestrian` (0.50); eval.json's
+`not_measured` lists what a setting left out, and each record counts its `red_lights_run`.
+
 On CARLA (`world: carla`) every env connects to the server `EvalSettings.carla` names (host, its first
 port and Traffic Manager port; CARLA's defaults when None), as a training env does with the run's config.
 One CARLA server holds one world, so CARLA evaluation runs in one process: `jobs` > 1 is refused there.
@@ -32,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from vlmrl.config import CarlaConfig
+from vlmrl.config import MAX_PEDESTRIANS, TRAFFIC_LIGHT_MODES, CarlaConfig
 from vlmrl.core.errors import UserError
 from vlmrl.core.state import Termination
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
@@ -56,8 +61,9 @@ from vlmrl.metrics import (
 DOCUMENT_FORMAT = "vlmrl-eval/1"
 DENSITIES = tuple(TRAFFIC_DENSITIES)
 POLICIES = ("autopilot", "random", "checkpoint")
-# Leaderboard infractions the embedded simulator cannot produce or the env does not report.
-NOT_MEASURED = ("collisions_pedestrian", "red_light", "stop_infraction")
+# Leaderboard infractions the embedded simulator cannot produce (no stop signs), and those a setting leaves
+# out: pedestrian hits without walkers, red lights with env.traffic_lights off.
+NOT_MEASURED = ("stop_infraction",)
 # What eval.json says the driving score was computed on, per world.
 COMPUTED_ON = {
     "sim": "the vlmrl embedded simulator (not CARLA): comparable in form, not in value",
@@ -97,6 +103,8 @@ class EpisodeTask:
     world: str = "sim"
     max_steps: int | None = None
     carla: CarlaConfig | None = None  # the server of a CARLA world (see EvalSettings)
+    traffic_lights: str = "off"
+    pedestrians: int = 0
 
     def where(self) -> dict[str, Any]:
         """The fields of the task a RouteEpisode repeats."""
@@ -127,6 +135,8 @@ class EvalSettings:
     max_steps: int | None = None
     world: str = "sim"
     carla: CarlaConfig | None = None
+    traffic_lights: str = "off"  # env.traffic_lights: off, observe or obey
+    pedestrians: int = 0  # env.pedestrians
 
     def check(self) -> None:
         """UserError for any value that cannot be evaluated (before any work is done)."""
@@ -148,10 +158,25 @@ class EvalSettings:
             raise UserError(f"unknown route split {self.routes!r}: use one of {', '.join(SPLITS)}")
         if self.max_steps is not None and self.max_steps < 1:
             raise UserError(f"--max-steps must be at least 1, got {self.max_steps}")
+        if self.traffic_lights not in TRAFFIC_LIGHT_MODES:
+            raise UserError(
+                f"unknown traffic_lights {self.traffic_lights!r}: use one of {', '.join(TRAFFIC_LIGHT_MODES)}"
+            )
+        if not 0 <= self.pedestrians <= MAX_PEDESTRIANS:
+            raise UserError(f"pedestrians must be in 0..{MAX_PEDESTRIANS}, got {self.pedestrians}")
         lists = (("maps", self.maps), ("traffic", self.traffic), ("seeds", self.seeds))
         for name, values in (*lists, ("only-routes", self.route_indices or ())):
             if len(set(values)) != len(values):
                 raise UserError(f"--{name} lists a value twice: {', '.join(map(str, values))}")
+
+    def not_measured(self) -> list[str]:
+        """The leaderboard infractions these settings cannot produce."""
+        unmeasured = {
+            "collisions_pedestrian": self.pedestrians == 0,
+            "red_light": self.traffic_lights == "off",
+            **dict.fromkeys(NOT_MEASURED, True),
+        }
+        return [kind for kind, left_out in unmeasured.items() if left_out]
 
     def to_dict(self) -> dict[str, Any]:
         """The settings as JSON-ready data (tuples as lists); `carla` only for a CARLA world, as its dict."""
@@ -209,6 +234,8 @@ def plan_tasks(settings: EvalSettings, routes: dict[str, list[dict[str, Any]]]) 
             world=settings.world,
             max_steps=settings.max_steps,
             carla=settings.carla,
+            traffic_lights=settings.traffic_lights,
+            pedestrians=settings.pedestrians,
         )
         for name in settings.maps
         for density in settings.traffic
@@ -225,14 +252,24 @@ def check_jobs(jobs: int, world: str) -> None:
         raise UserError(f"--jobs {jobs}: CARLA evaluation runs in one process on one server; use --jobs 1")
 
 
-def eval_env(map_name: str, traffic: str, world: str, carla: CarlaConfig | None):
-    """An eval-mode env on `map_name`: on CARLA connected to `carla`'s first server, as training's env 0."""
+def eval_env(
+    map_name: str,
+    traffic: str,
+    world: str,
+    carla: CarlaConfig | None,
+    traffic_lights: str = "off",
+    pedestrians: int = 0,
+):
+    """An eval-mode env on `map_name`: on CARLA connected to `carla`'s first server, as training's env 0;
+    lights and walkers as env.traffic_lights and env.pedestrians."""
     from vlmrl.worlds import make_env
 
     return make_env(
         map_name,
         traffic,
         world=world,
+        traffic_lights=traffic_lights,
+        pedestrians=pedestrians,
         eval_mode=True,
         seed=0,  # every episode's reset reseeds the world; 0 keeps construction the same everywhere
         success_radius_m=SUCCESS_RADIUS_M,
@@ -249,7 +286,9 @@ def check_policy(policy: PolicySpec, settings: EvalSettings) -> Any:
 
     model = load_policy_model(policy.model_path, policy.algo)
     for name in settings.maps:
-        env = eval_env(name, "empty", settings.world, settings.carla)
+        env = eval_env(
+            name, "empty", settings.world, settings.carla, settings.traffic_lights, settings.pedestrians
+        )
         try:
             check_spaces(model, env, policy.model_path, f"the env on map {name!r}")
         finally:
@@ -263,7 +302,7 @@ class EpisodeRunner:
 
     def __init__(self, policy: PolicySpec, model: Any = None) -> None:
         self.policy = policy
-        self.envs: dict[tuple[str, str, str], Any] = {}
+        self.envs: dict[tuple[str, str, str, str, int], Any] = {}
         self.model = model
         self.torch_threads: int | None = None
         if policy.kind == "checkpoint":
@@ -277,10 +316,12 @@ class EpisodeRunner:
                 self.model = load_policy_model(policy.model_path, policy.algo)
 
     def env(self, task: EpisodeTask):
-        """The env for a task's map, density and world, built on first use."""
-        key = (task.map, task.traffic, task.world)
+        """The env for a task's map, density, world, lights and walkers, built on first use."""
+        key = (task.map, task.traffic, task.world, task.traffic_lights, task.pedestrians)
         if key not in self.envs:
-            self.envs[key] = eval_env(task.map, task.traffic, task.world, task.carla)
+            self.envs[key] = eval_env(
+                task.map, task.traffic, task.world, task.carla, task.traffic_lights, task.pedestrians
+            )
         return self.envs[key]
 
     def actor(self, task: EpisodeTask) -> Callable[[Any, Any], np.ndarray]:
@@ -306,7 +347,7 @@ class EpisodeRunner:
         while termination is None:
             obs, _, terminated, truncated, info = env.step(act(env, obs))
             state = info["state"]
-            record.step(state)
+            record.step(state, info.get("red_lights_run", 0))
             if terminated or truncated:
                 termination = info["termination"]
             elif abs(float(state.lateral_offset_m)) > ROUTE_DEVIATION_M:
@@ -434,7 +475,7 @@ def evaluation_document(
             "coefficients": INFRACTION_PENALTIES,
             "ending_infractions": list(ROUTE_ENDING_INFRACTIONS),
             "infraction_kinds": list(INFRACTION_KINDS),
-            "not_measured": list(NOT_MEASURED),
+            "not_measured": settings.not_measured(),
         },
         "routes": routes,
         "summary": summary,

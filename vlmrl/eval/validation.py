@@ -2,7 +2,7 @@
 
 `validator(config)` is the hook `vlmrl train` hands to the Trainer: it drives a checkpoint's policy
 deterministically on the first `train.validation_routes` validation routes of the training map (spawn
-pairs disjoint from the 10 test routes) at the training density, one episode each, seed 0. On CARLA it
+pairs disjoint from the 10 test routes) at the training density, lights and walkers, one episode each, seed 0. On CARLA it
 connects to the server slot after the training envs' (`vlmrl.worlds.validation_carla`), never to a
 server a training env is ticking.
 """
@@ -31,6 +31,8 @@ def validation_settings(config: ExperimentConfig) -> EvalSettings:
         route_indices=tuple(range(config.train.validation_routes)),
         world=world,
         carla=validation_carla(config.carla, config.train.n_envs) if world == "carla" else None,
+        traffic_lights=config.env.traffic_lights,
+        pedestrians=config.env.pedestrians,
     )
     settings.check()
     return settings

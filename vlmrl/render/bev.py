@@ -16,19 +16,28 @@ Size, from the two budgets of the issue:
 Channels (ordered like the reference: static layers first, vehicle history oldest first):
   0 drivable area (255), 1 lane markings (255 solid, 120 broken), 2 the route ahead (255),
   3..6 other vehicles 15, 10, 5 and 0 steps ago (1.0, 0.67, 0.33 s and now at 15 Hz; the reference
-  meant 0/5/10/15 but pushed its history twice per step), 7 the ego (255).
+  meant 0/5/10/15 but pushed its history twice per step), 7 the ego (255);
+  then, only when asked for (so the default observation keeps its 8 channels):
+  `stop_lines` (env.traffic_lights observe/obey) the stop lines of red (255) and yellow (120) lights, a
+  1 m band across the start of each connector a light governs (CARLA-Roach's BEV draws them so), and
+  `pedestrians` (env.pedestrians > 0) the walkers now (255), each drawn at least 2 x 2 px (1.25 m
+  square at 1.6 px/m: a 0.5 m person would otherwise vanish between pixels). With both the mask is
+  10 x 56 x 56 = 31,360 B, so a 100k-transition buffer's masks take 6.27 GB, over the 6 GB budget.
 Static layers come from the per-map cache (`static.py`) with one `cv2.warpAffine` per step.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 
+from vlmrl.core.geometry import box_corners
+from vlmrl.core.world import SignalState
 from vlmrl.render.geometry import ViewSpec, apply_affine, world_to_view
-from vlmrl.render.static import SUBPIXEL_BITS, StaticLayers, static_layers
+from vlmrl.render.static import SUBPIXEL_BITS, StaticLayers, static_layers, stop_line_segments
 
 BEV_SPEC = ViewSpec(size_px=56, pixels_per_m=1.6, behind_px=14)
 BEV_CHANNELS = (
@@ -42,9 +51,36 @@ BEV_CHANNELS = (
     "ego",
 )
 EGO_CHANNEL = 7
+STOP_LINE_CHANNEL = "stop_lines"
+PEDESTRIAN_CHANNEL = "pedestrians"
+STOP_LINE_VALUES = ((SignalState.YELLOW, 120), (SignalState.RED, 255))  # drawn in this order: red wins
+STOP_LINE_WIDTH_M = 1.0
+MIN_WALKER_HALF_PX = 1.0  # a walker's box is drawn at least this many pixels to each side of its centre
 HISTORY_STEPS = (15, 10, 5, 0)  # steps back of each vehicle channel, oldest first
 ROUTE_WIDTH_M = 2.0
 ROUTE_BEHIND_POINTS = 3  # route waypoints kept behind the current one (so the band reaches the ego)
+
+
+def bev_channels(stop_lines: bool = False, pedestrians: bool = False) -> tuple[str, ...]:
+    """The channel names of a BEV with the optional stop-line and pedestrian channels, in mask order."""
+    return (
+        BEV_CHANNELS
+        + ((STOP_LINE_CHANNEL,) if stop_lines else ())
+        + ((PEDESTRIAN_CHANNEL,) if pedestrians else ())
+    )
+
+
+class Walkers(NamedTuple):
+    """The walkers a renderer draws: centres (W,2) m, headings (W,) rad, half length/width (W,2) m."""
+
+    xy: np.ndarray
+    yaw_rad: np.ndarray
+    extent: np.ndarray
+
+    def corners(self, min_half_m: float = 0.0) -> np.ndarray:
+        """(W,4,2) world corners, each half side at least `min_half_m` (so a small view still shows them)."""
+        extent = np.maximum(np.asarray(self.extent, dtype=np.float64), min_half_m)
+        return box_corners(np.asarray(self.xy, dtype=np.float64), np.asarray(self.yaw_rad), extent)
 
 
 class VehicleHistory:
@@ -89,16 +125,22 @@ def fill_boxes(canvases: list[np.ndarray], corners_px: np.ndarray, canvas_of_box
 
 
 class BevRenderer:
-    """Renders the (C, H, W) masks of one map; the static layers are shared by all renderers of the map."""
+    """Renders the (C, H, W) masks of one map; the static layers are shared by all renderers of the map.
+    `stop_lines` / `pedestrians` add those channels (see the module docstring)."""
 
-    def __init__(self, graph, spec: ViewSpec = BEV_SPEC) -> None:
+    def __init__(
+        self, graph, spec: ViewSpec = BEV_SPEC, *, stop_lines: bool = False, pedestrians: bool = False
+    ) -> None:
         self.spec = spec
         self.layers: StaticLayers = static_layers(graph, spec.pixels_per_m)
+        self.channels = bev_channels(stop_lines, pedestrians)
+        self._line_signal = np.asarray(graph.signal_lanes[:, 0], dtype=np.int64)
+        self._lines = stop_line_segments(graph) if stop_lines else None
 
     @property
     def shape(self) -> tuple[int, int, int]:
         """(C, H, W) of the masks `render` returns, for the observation space."""
-        return len(BEV_CHANNELS), self.spec.size_px, self.spec.size_px
+        return len(self.channels), self.spec.size_px, self.spec.size_px
 
     def render(
         self,
@@ -107,11 +149,15 @@ class BevRenderer:
         ego_corners: np.ndarray,
         route_xy: np.ndarray,
         vehicles: list[np.ndarray],
+        signal_states: np.ndarray | None = None,
+        walkers: Walkers | None = None,
     ) -> np.ndarray:
         """Masks for one step.
 
         ego_corners: (4,2) world corners of the ego box; route_xy: (K,2) route waypoints from about the
-        ego onward; vehicles: one (A,4,2) array of world corners per history channel, oldest first.
+        ego onward; vehicles: one (A,4,2) array of world corners per history channel, oldest first;
+        signal_states: (S,) SignalState of each light (the stop-line channel's input, needed with it);
+        walkers: the walkers now (the pedestrian channel's input, none drawn when None).
         """
         size = self.spec.size_px
         world_view = world_to_view(self.spec, ego_xy, ego_yaw_rad)
@@ -135,7 +181,27 @@ class BevRenderer:
         channel = np.repeat(np.arange(3, 3 + len(vehicles) + 1), [*(len(v) for v in vehicles), 1])
         channel[-1] = EGO_CHANNEL
         fill_boxes(list(masks), apply_affine(world_view, boxes), channel, 255)
+        if self._lines is not None:
+            if signal_states is None:
+                raise ValueError("a BEV with the stop-line channel needs the lights' signal_states")
+            self._draw_stop_lines(masks[self.channels.index(STOP_LINE_CHANNEL)], world_view, signal_states)
+        if PEDESTRIAN_CHANNEL in self.channels and walkers is not None and len(walkers.xy):
+            corners = apply_affine(world_view, walkers.corners(MIN_WALKER_HALF_PX / self.spec.pixels_per_m))
+            pedestrians = masks[self.channels.index(PEDESTRIAN_CHANNEL)]
+            fill_boxes([pedestrians], corners, np.zeros(len(corners), np.int64), 255)
         return masks
+
+    def _draw_stop_lines(self, canvas: np.ndarray, world_view: np.ndarray, signal_states: np.ndarray) -> None:
+        """The stop lines of red and yellow lights into `canvas` (the view clips the far ones)."""
+        assert self._lines is not None
+        states = np.asarray(signal_states, dtype=np.int64)[self._line_signal]
+        thickness = max(1, round(STOP_LINE_WIDTH_M * self.spec.pixels_per_m))
+        for state, value in STOP_LINE_VALUES:
+            chosen = self._lines[states == state]
+            if len(chosen) == 0:
+                continue
+            px = np.round(apply_affine(world_view, chosen) * (1 << SUBPIXEL_BITS)).astype(np.int32)
+            cv2.polylines(canvas, list(px), False, value, thickness, cv2.LINE_8, SUBPIXEL_BITS)
 
     def _route_window(self, route_xy: np.ndarray, ego_xy: np.ndarray) -> slice:
         """The leading part of the route within the view's reach (the route is given from the ego onward)."""

@@ -9,6 +9,9 @@ Motion cue: a still frame carries no speed, so every moving vehicle (the ego inc
 band behind its rear bumper, in a paler shade of its colour, as long as the distance it covers in
 TRAIL_SECONDS (capped at TRAIL_MAX_M): a car closing fast on a stopped one looks different from one
 following slowly at the same gap. Trails are drawn under all boxes.
+
+Walkers (env.pedestrians > 0) are small boxes in a person's colour (magenta, far from every other colour
+of the frame), drawn over the vehicles, at least 0.5 m square; a frame without walkers is unchanged.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from vlmrl.render.bev import compose, fill_boxes
+from vlmrl.render.bev import Walkers, compose, fill_boxes
 from vlmrl.render.geometry import ViewSpec, apply_affine, world_to_view
 from vlmrl.render.static import MARKING_BROKEN, MARKING_SOLID, graph_key, static_layers
 
@@ -31,6 +34,8 @@ VEHICLE = (40, 110, 235)  # blue
 EGO = (235, 45, 45)  # red
 VEHICLE_TRAIL = (135, 180, 250)  # pale blue
 EGO_TRAIL = (250, 150, 140)  # pale red
+PEDESTRIAN = (215, 60, 215)  # magenta
+MIN_WALKER_HALF_M = 0.25  # a walker is drawn at least 0.5 m square (4 x 4 px at 8 px/m)
 
 TRAIL_SECONDS = 0.4  # a trail is the distance covered in this time (at 8 px/m: 3.2 px per m/s)
 TRAIL_MAX_M = 6.0
@@ -69,9 +74,11 @@ class FrameRenderer:
         vehicles: np.ndarray,
         ego_speed_ms: float = 0.0,
         vehicle_speed_ms: np.ndarray | None = None,
+        walkers: Walkers | None = None,
     ) -> np.ndarray:
         """One frame: ego_corners (4,2) and vehicles (A,4,2) are world corners (front-left, front-right,
-        rear-right, rear-left, as `box_corners` gives them); speeds (m/s, default 0) set the trails."""
+        rear-right, rear-left, as `box_corners` gives them); speeds (m/s, default 0) set the trails;
+        walkers (default none) are drawn last."""
         size = self.spec.size_px
         world_view = world_to_view(self.spec, ego_xy, ego_yaw_rad)
         frame = cv2.warpAffine(
@@ -92,6 +99,11 @@ class FrameRenderer:
         )
         fill_boxes(canvases, apply_affine(world_view, vehicles), np.zeros(len(vehicles), np.int64), VEHICLE)
         fill_boxes(canvases, apply_affine(world_view, ego_corners[None]), np.zeros(1, np.int64), EGO)
+        if walkers is not None and len(walkers.xy):
+            corners = walkers.corners(MIN_WALKER_HALF_M)
+            fill_boxes(
+                canvases, apply_affine(world_view, corners), np.zeros(len(corners), np.int64), PEDESTRIAN
+            )
         return frame
 
 

@@ -1,4 +1,5 @@
-"""Static map layers (drivable area, lane markings) rasterised once per map and resolution, then cached.
+"""Static map layers (drivable area, lane markings) rasterised once per map and resolution, then cached;
+the traffic lights' stop lines as world segments (their colour changes, their place does not).
 
 Per step the renderers only crop these big images with one `cv2.warpAffine`; nothing static is redrawn.
 Raster convention: column = (x - origin_x) * ppm, row = (y - origin_y) * ppm (pixel centres at integers).
@@ -62,6 +63,22 @@ def static_layers(graph, pixels_per_m: float) -> StaticLayers:
     if key not in _CACHE:
         _CACHE[key] = rasterise(graph, pixels_per_m)
     return _CACHE[key]
+
+
+_STOP_LINES: dict[tuple, np.ndarray] = {}
+
+
+def stop_line_segments(graph) -> np.ndarray:
+    """(Q, 2, 2) world endpoints (left, right) of the stop line of each `graph.signal_lanes` row: across
+    the governed lane's start (s = 0), one lane width wide (cached per map)."""
+    key = graph_key(graph)
+    if key not in _STOP_LINES:
+        first = graph.lane_start[graph.signal_lanes[:, 1]]
+        yaw = graph.point_yaw[first]
+        right = np.stack([-np.sin(yaw), np.cos(yaw)], axis=1) * (graph.point_width[first] / 2.0)[:, None]
+        start = graph.points[first]
+        _STOP_LINES[key] = np.stack([start - right, start + right], axis=1).reshape(-1, 2, 2)
+    return _STOP_LINES[key]
 
 
 def lane_edges(graph) -> tuple[np.ndarray, np.ndarray]:

@@ -230,3 +230,28 @@ def test_lights_off_every_light_is_green_and_nobody_waits_for_one():
     world.set_traffic(20)
     _, signals = trace(world, 30)
     assert signals.shape == (30, 24) and np.all(signals == GREEN)
+
+
+def bench_args(*argv: str):
+    import argparse
+
+    from vlmrl.bench import sim as bench_sim
+
+    parser = argparse.ArgumentParser()
+    bench_sim.add_arguments(parser)
+    return bench_sim, parser.parse_args(list(argv))
+
+
+def test_bench_sim_times_lights_beside_the_plain_world_and_reports_runs():
+    from vlmrl.core.errors import UserError
+
+    bench_sim, args = bench_args(
+        "--map", str(shared_map_path("Town02")), "--traffic-lights", "--steps", "600", "--env-steps", "20"
+    )
+    result = bench_sim.run(args)
+    assert result["traffic_lights"] is True and result["pedestrians"] == 0
+    assert result["world_steps_per_second"] > 0 and result["baseline_world_steps_per_second"] > 0
+    assert result["red_light_runs"] == 0 and result["gridlocks_over_60_s"] == 0
+    bench_sim, args = bench_args("--pedestrians", "-1")
+    with pytest.raises(UserError, match="--pedestrians must be >= 0"):
+        bench_sim.run(args)

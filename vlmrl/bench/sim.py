@@ -2,7 +2,10 @@
 
 Three measurements in one run, all on one process:
 1. traffic only (no ego) for --steps steps: world ms/step, background collisions per 1,000 steps and
-   the longest time any vehicle stood still (measured before any respawn);
+   the longest time any vehicle stood still (measured before any respawn; waiting at a red light is not
+   standing still), the standstills over GRIDLOCK_S, red-light runs and the world's other counters
+   (vehicles hitting walkers). With --traffic-lights or --pedestrians the same run without them is
+   timed side by side (the two worlds step in alternating blocks, so both see the same machine load);
 2. the full env step (DrivingEnv on the same map and traffic, the autopilot driving the ego): env.step
    time with its BEV observation, split into world and BEV time, plus the RGB frame for the VLM;
 3. with --vs highway-env: highway-env's intersection-v1 at 15 Hz with continuous actions and the same
@@ -24,6 +27,8 @@ from vlmrl.core.errors import UserError
 
 TARGET_ENV_STEPS_PER_S = 1000.0
 TARGET_RATIO_VS_HIGHWAY_ENV = 10.0
+GRIDLOCK_S = 60.0  # a vehicle standing still longer than this (not at a red light) is in a gridlock
+BLOCK_STEPS = 500  # steps of one world between switches when two are timed side by side
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -32,6 +37,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--map", default=None, help="a shipped town's name or an .xodr path (default: the config's)"
     )
     parser.add_argument("--vehicles", type=int, default=20, help="background vehicles (default 20)")
+    parser.add_argument(
+        "--traffic-lights", action="store_true", help="lights cycle and background vehicles obey them"
+    )
+    parser.add_argument("--pedestrians", type=int, default=0, help="walkers on the sidewalks (default 0)")
     parser.add_argument(
         "--steps", type=int, default=10000, help="traffic-only steps for the sanity run (default 10000)"
     )
@@ -76,14 +85,33 @@ def run(args: argparse.Namespace) -> dict:
     from vlmrl.maps import load_map
     from vlmrl.sim.world import SimWorld
 
-    for name in ("vehicles", "steps", "env_steps", "vs_steps"):
-        if getattr(args, name) < (0 if name == "vehicles" else 1):
-            raise UserError(f"--{name.replace('_', '-')} must be {'>= 0' if name == 'vehicles' else '>= 1'}")
+    for name in ("vehicles", "pedestrians", "steps", "env_steps", "vs_steps"):
+        least = 0 if name in ("vehicles", "pedestrians") else 1
+        if getattr(args, name) < least:
+            raise UserError(f"--{name.replace('_', '-')} must be >= {least}")
     _single_thread()
     graph = load_map(args.map or EnvConfig().map)
-    result: dict[str, Any] = {"map": graph.name, "vehicles": args.vehicles, "steps": args.steps}
-    result.update(_traffic_only(SimWorld(graph, seed=args.seed), args.vehicles, args.steps, args.seed))
-    result.update(_env_steps(SimWorld(graph, seed=args.seed), args.vehicles, args.env_steps, args.seed))
+    result: dict[str, Any] = {
+        "map": graph.name,
+        "vehicles": args.vehicles,
+        "traffic_lights": args.traffic_lights,
+        "pedestrians": args.pedestrians,
+        "steps": args.steps,
+    }
+
+    def make_world() -> SimWorld:
+        made = SimWorld(graph, seed=args.seed, traffic_lights=args.traffic_lights)
+        if args.pedestrians:
+            try:
+                made.set_pedestrians(args.pedestrians)
+            except ValueError as exc:
+                raise UserError(f"--pedestrians {args.pedestrians} on {graph.name}: {exc}") from None
+        return made
+
+    featured = args.traffic_lights or args.pedestrians > 0
+    baseline = SimWorld(graph, seed=args.seed) if featured else None
+    result.update(_traffic_only(make_world(), baseline, args.vehicles, args.steps, args.seed))
+    result.update(_env_steps(make_world(), args.vehicles, args.env_steps, args.seed))
     result["steps_per_second_target"] = TARGET_ENV_STEPS_PER_S
     if args.vs == "highway-env":
         peer = _highway_env(args.vehicles, args.vs_steps, args.seed)
@@ -110,30 +138,69 @@ def _progress(total: int, desc: str):
     return tqdm(total=total, desc=desc, unit="step", leave=False, mininterval=0.5)
 
 
-def _traffic_only(world, vehicles: int, steps: int, seed: int) -> dict:
-    world.reset(seed)
-    world.set_traffic(vehicles)
-    elapsed = cpu = 0.0
-    with _progress(steps, "traffic") as bar:
-        for done in range(steps):
+class _TrafficRun:
+    """One world stepped with traffic only: its step times and its standstills over GRIDLOCK_S."""
+
+    def __init__(self, world, vehicles: int, seed: int) -> None:
+        world.reset(seed)
+        world.set_traffic(vehicles)
+        self.world = world
+        self.elapsed = self.cpu = 0.0
+        self.gridlocks = 0
+        self._locked = np.zeros(world.traffic.fleet.n, dtype=bool)
+
+    def steps(self, n: int) -> None:
+        """Step n times; only the step calls are timed (the gridlock count is read between them)."""
+        world = self.world
+        for _ in range(n):
             start, start_cpu = time.perf_counter(), time.process_time()
             world.step(None)
-            elapsed += time.perf_counter() - start
-            cpu += time.process_time() - start_cpu
-            if done % 500 == 499:
-                bar.update(500)
+            self.elapsed += time.perf_counter() - start
+            self.cpu += time.process_time() - start_cpu
+            locked = world.traffic.fleet.stopped_s > GRIDLOCK_S
+            self.gridlocks += int((locked & ~self._locked).sum())
+            self._locked = locked
+
+    def timing(self, steps: int) -> dict:
+        """Wall and CPU time per step over `steps` steps."""
+        return {
+            "world_ms_per_step": round(1000.0 * self.elapsed / steps, 4),
+            "world_steps_per_second": round(steps / self.elapsed, 1),
+            "world_cpu_ms_per_step": round(1000.0 * self.cpu / steps, 4),
+        }
+
+
+def _traffic_only(world, baseline, vehicles: int, steps: int, seed: int) -> dict:
+    """Traffic-only timing and counters of `world`, and of `baseline` (the same without lights or
+    walkers) stepped in alternating blocks when given."""
+    runs = [_TrafficRun(world, vehicles, seed)]
+    if baseline is not None:
+        runs.append(_TrafficRun(baseline, vehicles, seed))
+    with _progress(steps, "traffic") as bar:
+        for done in range(0, steps, BLOCK_STEPS):
+            block = min(BLOCK_STEPS, steps - done)
+            for run in runs:
+                run.steps(block)
+            bar.update(block)
     stats = world.stats
-    return {
-        "world_ms_per_step": round(1000.0 * elapsed / steps, 4),
-        "world_steps_per_second": round(steps / elapsed, 1),
-        "world_cpu_ms_per_step": round(1000.0 * cpu / steps, 4),
-        "background_collisions": stats["background_collisions"],
-        "background_collisions_per_1000_steps": round(1000.0 * stats["background_collisions"] / steps, 3),
-        "max_stopped_s": round(stats["max_stopped_s"], 2),
-        "respawns": stats["respawns"],
-        "stuck_removals": stats["stuck_removals"],
-        "deadlocks_resolved": stats["deadlocks_resolved"],
-    }
+    result = runs[0].timing(steps)
+    if baseline is not None:
+        result.update({f"baseline_{key}": value for key, value in runs[1].timing(steps).items()})
+    result.update(
+        {
+            "background_collisions": stats["background_collisions"],
+            "background_collisions_per_1000_steps": round(1000.0 * stats["background_collisions"] / steps, 3),
+            "max_stopped_s": round(stats["max_stopped_s"], 2),
+            "gridlocks_over_60_s": runs[0].gridlocks,
+            "respawns": stats["respawns"],
+            "stuck_removals": stats["stuck_removals"],
+            "deadlocks_resolved": stats["deadlocks_resolved"],
+        }
+    )
+    # The world's further counters (red-light runs, vehicles hitting walkers, ...), as it names them.
+    skip = {"steps", "ego_collisions"}  # no ego drives here
+    result.update({key: value for key, value in stats.items() if key not in result and key not in skip})
+    return result
 
 
 def _env_steps(world, vehicles: int, steps: int, seed: int) -> dict:

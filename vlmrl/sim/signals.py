@@ -26,6 +26,8 @@ GREEN_S = 10.0
 YELLOW_S = 3.0
 RED_S = 2.0
 STAGE_S = GREEN_S + YELLOW_S + RED_S
+_BOUNDS_S = np.array([GREEN_S, GREEN_S + YELLOW_S])  # into a group's turn: green before, yellow, then red
+_STATE_OF_PART = np.array([SignalState.GREEN, SignalState.YELLOW, SignalState.RED], dtype=np.int64)
 # Stream of SeedSequence(seed) the phase offsets are drawn from, apart from the world's other streams.
 OFFSET_STREAM = 0x5167
 
@@ -52,6 +54,7 @@ class SignalCycle:
         self.cycle_s = (n_groups * STAGE_S).astype(np.float64)  # float64 (J,) s, each junction's cycle
         self.offset_s = np.zeros(n_junctions)  # float64 (J,) s into its cycle at time 0
         self._light_cycle_s = self.cycle_s[self.junction]
+        self._turn_start_s = self.turn * STAGE_S  # float64 (S,) s into the cycle its group turns green
 
     @property
     def n_junctions(self) -> int:
@@ -65,9 +68,6 @@ class SignalCycle:
 
     def states(self, time_s: float) -> np.ndarray:
         """SignalState (S,) int64 of every light at time_s."""
-        into = (time_s + self.offset_s[self.junction]) % self._light_cycle_s
-        stage = into - self.turn * STAGE_S  # s since this light's group turned green (< 0: not yet)
-        states = np.full(len(stage), int(SignalState.RED), dtype=np.int64)
-        states[(stage >= 0.0) & (stage < GREEN_S)] = int(SignalState.GREEN)
-        states[(stage >= GREEN_S) & (stage < GREEN_S + YELLOW_S)] = int(SignalState.YELLOW)
-        return states
+        # s since this light's group last turned green; past its own stage it is red for the others' turns.
+        since = (time_s + self.offset_s[self.junction] - self._turn_start_s) % self._light_cycle_s
+        return _STATE_OF_PART[np.searchsorted(_BOUNDS_S, since, side="right")]

@@ -113,3 +113,42 @@ def test_drive_cli_runs_a_scenario():
     assert result["summary"]["scenario"] == "cut_in" and result["summary"]["traffic"] == "empty"
     (episode,) = result["episodes"]
     assert episode["scenario"]["scenario"] == "cut_in" and episode["scenario"]["released"]
+
+
+def test_eval_scenarios_end_to_end(tmp_path):
+    out = tmp_path / "eval"
+    argv = ["eval", "--policy", "autopilot", "--scenarios", "cut_in", "--seeds", "0", "1", "--out", str(out)]
+    done = subprocess.run(
+        [sys.executable, "-m", "vlmrl", *argv, "--no-progress"], capture_output=True, text=True, timeout=180
+    )
+    assert done.returncode == 0, done.stderr
+    assert "cut_in grid_small" in done.stdout and "event" in done.stdout
+    document = json.loads((out / "eval.json").read_text())
+    (row,) = document["scenarios"]["summary"]
+    assert (row["scenario"], row["map"], row["traffic"], row["episodes"]) == (
+        "cut_in",
+        "grid_small",
+        "empty",
+        2,
+    )
+    assert row["CR"] == 0.0 and row["event_rate"] == 1.0
+    records = document["records"]
+    assert [r["scenario"] for r in records] == ["cut_in", "cut_in"]
+    assert all(r["outcome"]["released"] for r in records)
+    spots = {s["index"] for s in document["scenarios"]["spots"]["cut_in"]["grid_small"]}
+    assert {r["route_index"] for r in records} == spots
+
+
+def test_eval_refuses_bad_scenario_input(tmp_path):
+    for extra, message in (
+        (["--scenarios", "nope"], "unknown scenario 'nope'"),
+        (["--scenarios", "all", "cut_in"], "not both"),
+        (["--scenarios", "cut_in", "--only-routes", "1"], "drop --routes / --only-routes"),
+    ):
+        done = subprocess.run(
+            [sys.executable, "-m", "vlmrl", "eval", "--policy", "autopilot", "--out", str(tmp_path), *extra],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert done.returncode == 2 and message in done.stderr, done.stderr

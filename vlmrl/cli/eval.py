@@ -2,7 +2,9 @@
 
 Writes eval.json (records, per-route results, the summary per map and density, the checkpoint's sha256,
 the config and package versions; byte-identical for the same checkpoint, settings and seeds) and
-timing.json (wall time, jobs) next to it, and prints a table.
+timing.json (wall time, jobs) next to it, and prints a table. `--scenarios NAME...|all` drives scenario
+presets' episodes instead of the routes (vlmrl.eval.scenarios): on --maps, else each preset's own town,
+at --traffic, else each preset's own density; eval.json's `scenarios` holds a row per preset.
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from pathlib import Path
 from vlmrl.core.errors import UserError
 from vlmrl.core.files import check_output_dir
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
+from vlmrl.scenarios import ALL, SCENARIO_NAMES, scenario_names
 
 POLICIES = ("autopilot", "random")
 DENSITIES = tuple(TRAFFIC_DENSITIES)
@@ -36,6 +39,7 @@ COLUMNS = (  # (summary key, header, format)
     ("IP", "IP", "{:>5.2f}"),
     ("strict_success_rate", "strict", "{:>6.2f}"),
 )
+EVENT_COLUMN = ("event_rate", "event", "{:>5.2f}")  # scenario rows: share of episodes whose event happened
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -64,9 +68,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--traffic",
         nargs="+",
-        default=[",".join(DENSITIES)],
+        default=None,
         metavar="DENSITY",
-        help="densities, comma- or space-separated (default: empty,regular,dense)",
+        help="densities, comma- or space-separated (default: empty,regular,dense; with --scenarios each "
+        "preset's own)",
+    )
+    parser.add_argument(
+        "--scenarios",
+        nargs="+",
+        metavar="NAME",
+        help=f"drive scenario presets instead of the routes: {', '.join(SCENARIO_NAMES)} or {ALL}",
     )
     parser.add_argument("--episodes-per-route", type=int, default=1, metavar="N", help="per seed (default 1)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0], metavar="S", help="seeds (default 0)")
@@ -101,6 +112,10 @@ def check_args(args: argparse.Namespace) -> None:
         raise UserError(f"unknown route split {args.routes!r}: use one of {', '.join(ROUTE_SPLITS)}")
     if args.jobs < 1:
         raise UserError(f"--jobs must be at least 1, got {args.jobs}")
+    if args.scenarios is not None:
+        scenario_names(args.scenarios)
+        if args.routes != "test" or args.only_routes is not None:
+            raise UserError("--scenarios drives the presets' own routes: drop --routes / --only-routes")
 
 
 def traffic_list(values: list[str]) -> tuple[str, ...]:
@@ -113,6 +128,9 @@ def run(args: argparse.Namespace) -> int:
     check_args(args)
     from vlmrl.eval.protocol import EvalSettings, PolicySpec, check_jobs
 
+    scenarios = scenario_names(args.scenarios) if args.scenarios is not None else None
+    traffic = traffic_list(args.traffic) if args.traffic is not None else DENSITIES
+
     checkpoint = None
     if args.target is not None:
         from vlmrl.rl.checkpoints import resolve_checkpoint
@@ -121,14 +139,24 @@ def run(args: argparse.Namespace) -> int:
         policy = PolicySpec("checkpoint", str(checkpoint.model_path), checkpoint.config.algo.name)
         maps = tuple(args.maps or [checkpoint.config.env.map])
         world = checkpoint.config.env.world
+        if scenarios is not None and world != "sim":
+            raise UserError(
+                f"{args.target} was trained on CARLA: scenarios run on the embedded simulator only"
+            )
         carla = checkpoint.config.carla if world == "carla" else None  # the run's host and first server
     else:
         policy = PolicySpec(args.policy)
         maps = tuple(args.maps or [DEFAULT_MAP])
         world, carla = "sim", None
+    if scenarios is not None:
+        from vlmrl.eval.scenarios import preset_maps_and_traffic
+
+        own_maps, own_traffic = preset_maps_and_traffic(scenarios)
+        maps = tuple(args.maps) if args.maps else own_maps
+        traffic = traffic if args.traffic is not None else own_traffic
     settings = EvalSettings(
         maps=maps,
-        traffic=traffic_list(args.traffic),
+        traffic=traffic,
         seeds=tuple(args.seeds),
         episodes_per_route=args.episodes_per_route,
         routes=args.routes,
@@ -150,22 +178,27 @@ def run(args: argparse.Namespace) -> int:
     from vlmrl.worlds import check_world
 
     check_world(world, carla)
-    routes = map_routes(settings)
+    if scenarios is None:
+        routes = map_routes(settings)
+        tasks = plan_tasks(settings, routes)
+    else:
+        from vlmrl.eval.scenarios import plan_scenario_tasks
+
+        tasks, spots = plan_scenario_tasks(scenarios, settings, traffic_given=args.traffic is not None)
     model = check_policy(policy, settings)
-    tasks = plan_tasks(settings, routes)
     if checkpoint is not None:
         print(f"vlmrl eval: {checkpoint.which} checkpoint {checkpoint.model_path}", file=sys.stderr)
     started = time.perf_counter()
     records = run_tasks(tasks, policy, jobs=args.jobs, progress=not args.no_progress, model=model)
     wall_s = time.perf_counter() - started
-    document = evaluation_document(
-        records,
-        settings,
-        routes,
-        policy,
-        checkpoint=checkpoint.describe() if checkpoint is not None else None,
-        config=checkpoint.config.model_dump(mode="json") if checkpoint is not None else None,
-    )
+    described = checkpoint.describe() if checkpoint is not None else None
+    config = checkpoint.config.model_dump(mode="json") if checkpoint is not None else None
+    if scenarios is None:
+        document = evaluation_document(records, settings, routes, policy, described, config)
+    else:
+        from vlmrl.eval.scenarios import scenario_document
+
+        document = scenario_document(records, settings, spots, policy, described, config)
     timing = {
         "wall_s": round(wall_s, 3),
         "episodes": len(records),
@@ -178,7 +211,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"eval_json": str(out / EVAL_FILE), **pick(document), "timing": timing}))
     else:
-        print_table(document["summary"], document["overall"])
+        if scenarios is not None:
+            print_table(document["scenarios"]["summary"], document["overall"], first=("scenario", "map"))
+        else:
+            print_table(document["summary"], document["overall"])
         print(
             f"{timing['episodes']} episodes in {wall_s:.1f} s ({timing['episodes_per_s']} episodes/s, "
             f"{args.jobs} job(s)); DS: leaderboard-1.0-style driving score on "
@@ -189,8 +225,11 @@ def run(args: argparse.Namespace) -> int:
 
 
 def pick(document: dict) -> dict:
-    """The parts of eval.json that --json prints."""
-    return {"summary": document["summary"], "overall": document["overall"]}
+    """The parts of eval.json that --json prints (with scenarios, their summary too)."""
+    picked = {"summary": document["summary"], "overall": document["overall"]}
+    if "scenarios" in document:
+        picked["scenarios"] = document["scenarios"]["summary"]
+    return picked
 
 
 def write_outputs(out: Path, document: dict, timing: dict) -> None:
@@ -202,21 +241,24 @@ def write_outputs(out: Path, document: dict, timing: dict) -> None:
         os.replace(staging, out / name)
 
 
-def print_table(summary: list[dict], overall: dict) -> None:
-    """The summary as a fixed-width table, one row per map and density."""
-    rows = [(row["map"], row["traffic"], row) for row in summary]
+def print_table(summary: list[dict], overall: dict, first: tuple[str, ...] = ("map",)) -> None:
+    """The summary as a fixed-width table, one row per map (or the `first` keys: scenario and map) and
+    density; scenario rows add their event rate."""
+    rows = [(" ".join(str(row[key]) for key in first), row["traffic"], row) for row in summary]
     if len(summary) > 1:
         rows.append(("all", "", overall))
-    map_width = max(len("map"), *(len(str(name)) for name, _, _ in rows))
-    header = f"{'map':<{map_width}}  {'traffic':<7}"
-    for _, title, fmt in COLUMNS:
+    columns = COLUMNS + (EVENT_COLUMN,) if "scenario" in first else COLUMNS
+    title = " ".join(first)
+    map_width = max(len(title), *(len(str(name)) for name, _, _ in rows))
+    header = f"{title:<{map_width}}  {'traffic':<7}"
+    for _, heading, fmt in columns:
         width = len(fmt.format(0 if "d" in fmt else 0.0))
-        header += f" {title:>{width}}"
+        header += f" {heading:>{width}}"
     print(header)
     for name, density, row in rows:
         line = f"{name:<{map_width}}  {density:<7}"
-        for key, _, fmt in COLUMNS:
-            value = row[key]
+        for key, _, fmt in columns:
+            value = row.get(key)
             width = len(fmt.format(0 if "d" in fmt else 0.0))
             line += " " + (f"{'-':>{width}}" if value is None else fmt.format(value))
         print(line)

@@ -105,6 +105,7 @@ class EpisodeTask:
     carla: CarlaConfig | None = None  # the server of a CARLA world (see EvalSettings)
     traffic_lights: str = "off"
     pedestrians: int = 0
+    scenario: str | None = None  # a scenario preset's episode (vlmrl.eval.scenarios): route_index = its spot
 
     def where(self) -> dict[str, Any]:
         """The fields of the task a RouteEpisode repeats."""
@@ -302,7 +303,7 @@ class EpisodeRunner:
 
     def __init__(self, policy: PolicySpec, model: Any = None) -> None:
         self.policy = policy
-        self.envs: dict[tuple[str, str, str, str, int], Any] = {}
+        self.envs: dict[tuple[str, str, str, str, int, str | None], Any] = {}
         self.model = model
         self.torch_threads: int | None = None
         if policy.kind == "checkpoint":
@@ -317,7 +318,11 @@ class EpisodeRunner:
 
     def env(self, task: EpisodeTask):
         """The env for a task's map, density, world, lights and walkers, built on first use."""
-        key = (task.map, task.traffic, task.world, task.traffic_lights, task.pedestrians)
+        key = (task.map, task.traffic, task.world, task.traffic_lights, task.pedestrians, task.scenario)
+        if task.scenario is not None and key not in self.envs:
+            from vlmrl.eval.scenarios import scenario_env
+
+            self.envs[key] = scenario_env(task)
         if key not in self.envs:
             self.envs[key] = eval_env(
                 task.map, task.traffic, task.world, task.carla, task.traffic_lights, task.pedestrians
@@ -340,7 +345,8 @@ class EpisodeRunner:
     def run(self, task: EpisodeTask) -> RouteEpisode:
         """Drive one task's episode to its end; its record."""
         env = self.env(task)
-        obs, _ = env.reset(seed=task.episode_seed, options={"route": (task.start, task.goal)})
+        where = {"route": (task.start, task.goal)} if task.scenario is None else {"spot": task.route_index}
+        obs, _ = env.reset(seed=task.episode_seed, options=where)
         act = self.actor(task)
         record = RouteEpisodeAccumulator()
         termination = None
@@ -354,6 +360,10 @@ class EpisodeRunner:
                 termination = ROUTE_DEVIATION
             elif task.max_steps is not None and record.steps >= task.max_steps:
                 termination = Termination.TIME_LIMIT.name.lower()
+        if task.scenario is not None:
+            from vlmrl.eval.scenarios import scenario_record
+
+            return scenario_record(record.finish(termination, **task.where()), env.outcome())
         return record.finish(termination, **task.where())
 
     def close(self) -> None:

@@ -24,6 +24,7 @@ class Spot:
     event_m: float  # m along the ego's route to the point where the actor meets its path
     actor_lanes: tuple[int, ...]  # the scripted actor's lane route (each a successor of the last)
     actor_s: float  # m along actor_lanes[0] where the actor is placed
+    route_length_m: float  # length of the ego's route
     detail: tuple[int, ...] = ()  # preset-specific indices (a junction's lanes, a light), for its script
 
 
@@ -45,7 +46,8 @@ class Scenario(ABC):
     summary: ClassVar[str]  # one line for --help and errors
     default_map: ClassVar[str]  # a shipped town it is placed on when no map is given
     traffic: ClassVar[str] = "empty"  # background density unless the user asks for another
-    world_options: ClassVar[dict[str, Any]] = {}  # SimWorld keyword arguments it needs
+    traffic_lights: ClassVar[str] = "off"  # env.traffic_lights it runs with (not off: the lights cycle)
+    pedestrians: ClassVar[int] = 0  # env.pedestrians likewise
 
     def __init__(self) -> None:
         self._spots: dict[int, tuple[LaneGraph, list[Spot]]] = {}

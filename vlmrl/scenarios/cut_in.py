@@ -58,6 +58,7 @@ class CutIn(Scenario):
                             event_m=route_distance_to(plan, merge),
                             actor_lanes=(side[0], int(turn), int(merge)),
                             actor_s=s,
+                            route_length_m=plan.length_m,
                         )
                     )
         return spots

@@ -27,13 +27,22 @@ def make_scenario_env(
     *,
     traffic: str | int | None = None,
     seed: int | None = 0,
+    traffic_lights: str | None = None,
+    pedestrians: int | None = None,
     **env_kwargs: Any,
 ) -> ScenarioEnv:
-    """A ScenarioEnv for preset `name` on `map` (default: the preset's town) with the preset's background
-    traffic unless `traffic` is given; UserError when the map cannot host it."""
+    """A ScenarioEnv for preset `name` on `map` (default: the preset's town); background traffic, lights
+    mode and walkers are the preset's unless given; UserError when the map cannot host it."""
     scenario = get_scenario(name)
     graph = load_map(map or scenario.default_map)
-    world = SimWorld(graph, seed=seed if seed is not None else 0, **scenario.world_options)
+    lights = scenario.traffic_lights if traffic_lights is None else traffic_lights
+    world = SimWorld(graph, seed=seed if seed is not None else 0, traffic_lights=lights != "off")
     return ScenarioEnv(
-        world, scenario, traffic=scenario.traffic if traffic is None else traffic, seed=seed, **env_kwargs
+        world,
+        scenario,
+        traffic=scenario.traffic if traffic is None else traffic,
+        traffic_lights=lights,
+        pedestrians=scenario.pedestrians if pedestrians is None else pedestrians,
+        seed=seed,
+        **env_kwargs,
     )

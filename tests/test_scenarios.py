@@ -152,3 +152,18 @@ def test_eval_refuses_bad_scenario_input(tmp_path):
             timeout=60,
         )
         assert done.returncode == 2 and message in done.stderr, done.stderr
+
+
+def test_red_light_runner_enters_on_red_while_the_ego_has_green_and_is_reproducible():
+    env = make_scenario_env("red_light_runner", "grid_large", seed=0)
+    try:
+        first, info = drive(env, seed=4, spot=2)
+        outcome = info["scenario"]
+        assert outcome["released"] and outcome["event"], outcome
+        assert (outcome["runner_light"], outcome["ego_light"]) == ("red", "green")
+        assert info["termination"] == "route_end" and not bool(info["state"].collided)  # the autopilot yields
+        second, again = drive(env, seed=4, spot=2)
+        assert again["scenario"] == outcome
+        assert all(np.array_equal(a, b) for a, b in zip(first, second, strict=True))
+    finally:
+        env.close()

@@ -10,7 +10,7 @@ from __future__ import annotations
 from vlmrl.core.errors import UserError
 
 ALL = "all"
-SCENARIO_NAMES = ("cut_in",)  # registry.SCENARIOS in this order
+SCENARIO_NAMES = ("cut_in", "red_light_runner")  # registry.SCENARIOS in this order
 
 
 def scenario_names(names: list[str] | tuple[str, ...]) -> tuple[str, ...]:

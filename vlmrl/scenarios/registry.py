@@ -9,9 +9,10 @@ from vlmrl.scenarios import SCENARIO_NAMES, check_scenario_name
 from vlmrl.scenarios.base import Scenario
 from vlmrl.scenarios.cut_in import CutIn
 from vlmrl.scenarios.env import ScenarioEnv
+from vlmrl.scenarios.red_light_runner import RedLightRunner
 from vlmrl.sim.world import SimWorld
 
-SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (CutIn,)}
+SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (CutIn, RedLightRunner)}
 assert tuple(SCENARIOS) == SCENARIO_NAMES, "vlmrl.scenarios.SCENARIO_NAMES must list the registry"
 
 

@@ -164,6 +164,28 @@ def test_on_yellow_a_car_that_can_stop_stops_and_one_too_close_goes():
     assert world.stats["red_light_runs"] == 0
 
 
+def test_a_grant_won_on_green_is_given_back_when_the_car_stops_for_yellow():
+    world = lit_world()
+    g = world.graph
+    signal = light(g, "457")
+    approach, connector = approach_to(g, signal)
+    world.lights.offset_s[:] = GREEN_S - 2.0  # yellow in 2 s
+    vid = world.add_vehicle([approach, connector], g.lane_length_m[approach] - 34.0, speed_ms=8.0)
+    world.set_desired_speed(vid, 8.0)
+    fleet = world.traffic.fleet
+    slot = int(np.flatnonzero(fleet.ids == vid)[0])
+    held_on_green = False
+    for _ in range(int(8 / world.dt)):
+        snap = world.step(None)
+        held = connector in fleet.held[slot].ravel().tolist()
+        if snap.signals[signal] == GREEN:
+            held_on_green |= held
+        else:
+            assert not held, "a car stopping for the light must not keep the crossing reserved"
+    assert held_on_green, "the crossing should have been granted while green"
+    assert fleet.path[slot, 0] == approach and fleet.speed[slot] < 0.5
+
+
 def entries_by_light_state(world: SimWorld, steps: int) -> tuple[np.ndarray, int]:
     """How often a vehicle's front crossed a stop line, by the light's state then (found from the
     vehicles' lanes and positions, not from the simulator's own counter), and the number of steps with

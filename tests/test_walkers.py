@@ -58,3 +58,187 @@ def test_generated_towns_get_walkways_along_their_road_edges(name):
     points = np.concatenate([_walkway(graph, e) for e in sidewalks])
     beyond = _distance_to_road(graph, points)
     assert np.all(beyond > 1.0) and np.median(beyond) == pytest.approx(1.5, abs=0.2)
+
+
+# ----------------------------------------------------------------------------------------- walkers
+
+
+def _town02_world(**kwargs):
+    from vlmrl.sim.world import SimWorld
+
+    return SimWorld(_graph("Town02"), seed=0, **kwargs)
+
+
+def _crossing_and_approach(world):
+    """A Town02 crossing, a junction connector starting under it, the lane leading into that connector,
+    and where along the crossing (m) the connector's centre line meets it."""
+    graph = world.graph
+    world.add_walker(int(np.flatnonzero(~graph.walk_crossing)[0]), 0.0, speed_ms=0.0)  # builds the network
+    net = world.walkers.net
+    crossing = int(np.flatnonzero(graph.walk_crossing)[0])
+    for h in range(net.hit_start[crossing], net.hit_start[crossing + 1]):
+        connector = int(net.hit_lane[h])
+        if net.hit_lane_s[h] < 3.0 and graph.predecessors[connector]:
+            world.set_pedestrians(0)
+            return crossing, connector, graph.predecessors[connector][0], float(net.hit_edge_s[h])
+    raise AssertionError("no connector starts under the crossing")
+
+
+def _car_past(world, vehicle_id: int, lane: int, lane_s: float) -> bool:
+    """Whether the vehicle's rear has passed the point lane_s of a lane on its path (or left that lane)."""
+    fleet = world.traffic.fleet
+    slot = int(np.flatnonzero(fleet.ids == vehicle_id)[0])
+    columns = np.flatnonzero(fleet.path[slot] == lane)
+    if columns.size == 0:
+        return True
+    along = fleet.path_start[slot, columns[0]] + lane_s - fleet.s[slot]
+    return bool(along < -fleet.extent[slot, 0])
+
+
+def test_a_walker_crosses_an_empty_road_to_the_sidewalk_on_the_other_side():
+    world = _town02_world()
+    crossing, *_ = _crossing_and_approach(world)
+    walker = world.add_walker(crossing, 0.0, forward=True, speed_ms=1.2)
+    net = world.walkers.net
+    far_end = world.graph.walk_points[world.graph.walk_start[crossing + 1] - 1]
+    seconds = net.length[crossing] / 1.2
+    for _ in range(int(seconds / world.dt) + 2):
+        snap = world.step(None)
+    index = int(np.flatnonzero(snap.walker_ids == walker)[0])
+    assert np.linalg.norm(snap.walker_xy[index] - far_end) < 0.5
+    assert not net.crossing[world.walkers.edge[index]]  # on a sidewalk again
+
+
+def test_a_walker_waits_at_the_kerb_for_a_car_that_could_not_stop_then_crosses(monkeypatch):
+    import vlmrl.sim.walkers as walkers_module
+
+    monkeypatch.setattr(walkers_module, "CROSS_PROBABILITY", 1.0)
+
+    def run(with_walker: bool):
+        world = _town02_world()
+        crossing, connector, approach, _ = _crossing_and_approach(world)
+        graph, start_node = world.graph, int(world.graph.walk_nodes[crossing, 0])
+        # A walker on a sidewalk 1 m before the node where the crossing starts: there in under a second.
+        sidewalk = next(
+            int(e)
+            for e in np.flatnonzero((graph.walk_nodes == start_node).any(1))
+            if not graph.walk_crossing[e]
+        )
+        ends_here = bool(graph.walk_nodes[sidewalk, 1] == start_node)
+        length = float(np.linalg.norm(np.diff(_walkway(graph, sidewalk), axis=0), axis=1).sum())
+        walker = world.add_walker(sidewalk, length - 1.0 if ends_here else 1.0, forward=ends_here)
+        if not with_walker:
+            world.set_pedestrians(0)
+        net = world.walkers.net
+        under = next(
+            h
+            for h in range(net.hit_start[crossing], net.hit_start[crossing + 1])
+            if net.hit_lane[h] == connector
+        )
+        car = world.add_vehicle([approach, connector], graph.lane_length_m[approach] - 16.0, speed_ms=8.0)
+        waited, past_when_entered, crossed, speeds = 0.0, None, False, []
+        for _ in range(int(20.0 / world.dt)):
+            snap = world.step(None)
+            speeds.append(
+                float(snap.actor_speed_ms[snap.actor_ids == car][0]) if car in snap.actor_ids else -1.0
+            )
+            if not with_walker:
+                continue
+            w = int(np.flatnonzero(snap.walker_ids == walker)[0])
+            waited += world.dt * (world.walkers.target[w] == crossing)
+            on_crossing = world.walkers.edge[w] == crossing
+            if past_when_entered is None and on_crossing:
+                gone = car not in snap.actor_ids
+                past_when_entered = gone or _car_past(world, car, connector, float(net.hit_lane_s[under]))
+            crossed |= past_when_entered is not None and not on_crossing
+        return waited, past_when_entered, crossed, speeds, world.stats["walker_hits"]
+
+    waited, past_when_entered, crossed, speeds, hits = run(True)
+    assert waited > 0.5  # it stood at the kerb while the car came
+    assert past_when_entered  # stepped out only behind it
+    assert crossed and hits == 0
+    assert speeds == run(False)[3]  # the car never braked for it
+
+
+def test_a_background_car_stops_for_a_walker_on_the_crossing_and_goes_on_after_it():
+    world = _town02_world()
+    crossing, connector, approach, along_crossing = _crossing_and_approach(world)
+    # A slow walker on the crossing 1 m before the car's lane, walking across it (3 m to clear it: 7.5 s).
+    walker = world.add_walker(crossing, along_crossing - 1.0, forward=True, speed_ms=0.4)
+    car = world.add_vehicle([approach, connector], world.graph.lane_length_m[approach] - 30.0, speed_ms=8.0)
+    stopped, min_gap = False, np.inf
+    for _ in range(int(25.0 / world.dt)):
+        snap = world.step(None)
+        w = int(np.flatnonzero(snap.walker_ids == walker)[0])
+        if car in snap.actor_ids:
+            c = int(np.flatnonzero(snap.actor_ids == car)[0])
+            stopped |= snap.actor_speed_ms[c] < 0.1
+            min_gap = min(min_gap, float(np.linalg.norm(snap.actor_xy[c] - snap.walker_xy[w])))
+    assert stopped
+    assert min_gap > world.traffic.fleet.extent[0, 0]  # it stood clear of the walker
+    assert car not in snap.actor_ids or _car_past(
+        world, car, connector, float(world.walkers.net.hit_lane_s[world.walkers.net.hit_start[crossing]])
+    )
+    assert world.stats["walker_hits"] == 0
+
+
+def test_an_ego_driven_into_a_walker_reports_a_pedestrian_collision_with_its_id():
+    from vlmrl.core.state import CollisionKind
+    from vlmrl.core.world import VehicleControl
+
+    world = _town02_world()
+    crossing, _, approach, along_crossing = _crossing_and_approach(world)
+    walker = world.add_walker(crossing, along_crossing, speed_ms=0.0)  # standing in the ego's way
+    length = world.graph.lane_length_m[approach]
+    xy, yaw = world.graph.lane_point(approach, length - 15.0)
+    world.spawn_ego(float(xy[0]), float(xy[1]), float(np.degrees(yaw)))
+    events = []
+    for _ in range(int(6.0 / world.dt)):
+        events = world.step(VehicleControl(throttle=0.6)).collisions
+        if events:
+            break
+    assert [(e.other_id, e.other_kind) for e in events] == [(walker, int(CollisionKind.PEDESTRIAN))]
+    assert walker >= 1_000_000 and events[0].speed_kmh > 10.0
+
+
+def test_walkers_are_seeded_and_leave_the_vehicles_streams_alone():
+    from vlmrl.sim.world import SimWorld
+
+    def trace(n_walkers: int, seed: int):
+        world = SimWorld(_graph("Town02"), seed=seed)
+        world.set_traffic(20)
+        world.set_pedestrians(n_walkers)
+        world.reset(seed)
+        first = world.step(None)
+        for _ in range(150):
+            snap = world.step(None)
+        return first, snap
+
+    first_a, a = trace(30, 3)
+    first_b, b = trace(30, 3)
+    np.testing.assert_array_equal(a.walker_xy, b.walker_xy)
+    np.testing.assert_array_equal(a.actor_xy, b.actor_xy)
+    assert len(a.walker_ids) == 30 and len(set(a.walker_ids.tolist()) & set(a.actor_ids.tolist())) == 0
+    assert not np.array_equal(trace(30, 4)[1].walker_xy, a.walker_xy)
+    first_none, _ = trace(0, 3)
+    np.testing.assert_array_equal(first_none.actor_xy, first_a.actor_xy)  # the same vehicles spawned
+    assert first_none.walker_xy.shape == (0, 2)
+
+
+def test_set_pedestrians_refuses_a_negative_count():
+    with pytest.raises(ValueError, match="n_walkers"):
+        _town02_world().set_pedestrians(-1)
+
+
+def test_no_background_vehicle_hits_a_walker_on_town02_with_20_vehicles_and_30_walkers():
+    world = _town02_world()
+    world.set_traffic(20)
+    world.set_pedestrians(30)
+    crossed = set()
+    for _ in range(3000):
+        world.step(None)
+        on = world.walkers.net.crossing[world.walkers.edge] & (world.walkers.target < 0)
+        crossed.update(world.walkers.ids[on].tolist())
+    assert len(crossed) >= 10  # walkers did cross roads among the cars
+    assert world.stats["walker_hits"] == 0
+    assert world.stats["background_collisions"] == 0

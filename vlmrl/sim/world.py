@@ -23,6 +23,7 @@ from vlmrl.sim.lanes import ConnectorIndex, DrivableMask, LaneLocator, LaneTable
 from vlmrl.sim.signals import SignalCycle
 from vlmrl.sim.traffic import Obstacle, Traffic, TrafficParams
 from vlmrl.sim.traffic.stoplines import StopLines
+from vlmrl.sim.walkers import Walkers, WalkNetwork
 
 if TYPE_CHECKING:
     from vlmrl.maps import LaneGraph
@@ -41,6 +42,7 @@ class _Stats:
     deadlocks_resolved: int = 0
     ego_collisions: int = 0
     red_light_runs: int = 0
+    walker_hits: int = 0
 
 
 class SimWorld:
@@ -50,6 +52,8 @@ class SimWorld:
     them by n new ones. Controls outside their ranges are clipped; a NaN control raises ValueError.
     traffic_lights=False: every light is GREEN and nothing stops for one; True: the lights cycle (seeded
     offsets per junction) and background vehicles obey them (a no-op on a map without lights).
+    set_pedestrians(n) puts n walkers on the sidewalks (vlmrl.sim.walkers); background vehicles yield to
+    them on crossings, and the ego touching one is a PEDESTRIAN collision.
     """
 
     def __init__(
@@ -86,6 +90,9 @@ class SimWorld:
         self.ego_extent = np.array([self.ego_params.half_length_m, self.ego_params.half_width_m])
         self.signal_states = np.full(len(graph.signals), int(SignalState.GREEN), dtype=np.int64)
         self.n_vehicles = 0
+        self.n_walkers = 0
+        self.walkers: Walkers | None = None  # built on the first set_pedestrians(n > 0)
+        self._walker_contacts: set[tuple[int, int]] = set()
         self.reset(seed)
 
     # ------------------------------------------------------------------------------------- protocol
@@ -94,8 +101,11 @@ class SimWorld:
         """Re-seed, remove the ego, respawn the background vehicles and zero the clock and stats."""
         # Two streams: the vehicles reset() respawns draw from their own, so what follows (set_traffic,
         # steps) depends only on the seed, not on how many vehicles the previous episode had.
-        main, respawn = np.random.SeedSequence(seed).spawn(2)
+        # The walkers' streams come third, so the vehicles' are the same with or without walkers.
+        main, respawn, walking = np.random.SeedSequence(seed).spawn(3)
+        walker_main, walker_respawn = walking.spawn(2)
         self.rng = np.random.default_rng(main)
+        self.walker_rng = np.random.default_rng(walker_main)
         self.time_s = 0.0
         self.frame = 0
         self.ego: EgoState | None = None
@@ -105,6 +115,9 @@ class SimWorld:
             self.lights.reset(seed)
             self.signal_states = self.lights.states(self.time_s)
         self.traffic.populate(self.n_vehicles, np.random.default_rng(respawn), None)
+        self._walker_contacts = set()
+        if self.walkers is not None:
+            self.walkers.populate(self.n_walkers, np.random.default_rng(walker_respawn))
 
     def spawn_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot:
         """Place (or teleport) the ego at rest with its box centre at (x, y); nearby traffic is moved away."""
@@ -123,6 +136,17 @@ class SimWorld:
         self.n_vehicles = int(n_vehicles)
         ego_xy = None if self.ego is None else self._ego_centre()
         self.traffic.populate(self.n_vehicles, self.rng, ego_xy)
+
+    def set_pedestrians(self, n_walkers: int) -> None:
+        """Replace the walkers by n_walkers new ones at random places on the map's sidewalks (0: none)."""
+        if n_walkers < 0:
+            raise ValueError(f"n_walkers must be >= 0, got {n_walkers}")
+        self.n_walkers = int(n_walkers)
+        if self.walkers is None and self.n_walkers:
+            self.walkers = Walkers(WalkNetwork(self.graph, self.table))
+        if self.walkers is not None:
+            self.walkers.populate(self.n_walkers, self.walker_rng)
+        self._walker_contacts = set()
 
     def step(self, control: VehicleControl | None) -> WorldSnapshot:
         """Advance one dt. `None` applies no control (traffic only when no ego has been spawned)."""
@@ -149,7 +173,9 @@ class SimWorld:
         lights = None
         if self.lights is not None:
             self.signal_states = lights = self.lights.states(self.time_s)
-        events = self.traffic.step(self.dt, self.time_s, self.rng, obstacle, lights)
+        walkers = self.walkers if self.n_walkers else None
+        walker_gap = None if walkers is None else walkers.vehicle_gaps(self.traffic.fleet)
+        events = self.traffic.step(self.dt, self.time_s, self.rng, obstacle, lights, walker_gap)
         stats = self._stats
         stats.steps += 1
         stats.background_collisions += len(events.crashes)
@@ -164,7 +190,9 @@ class SimWorld:
             for slot in events.ego_contacts:
                 other = int(self.traffic.fleet.ids[slot])
                 collisions.append(CollisionEvent(EGO_ID, other, int(CollisionKind.VEHICLE), speed_kmh))
-            stats.ego_collisions += len(collisions)
+        if walkers is not None:
+            collisions += self._step_walkers(walkers, obstacle)
+        stats.ego_collisions += len(collisions)
         return self._snapshot(collisions, self._ego_off_road())
 
     def close(self) -> None:
@@ -185,6 +213,7 @@ class SimWorld:
             "deadlocks_resolved": s.deadlocks_resolved,
             "ego_collisions": s.ego_collisions,
             "red_light_runs": s.red_light_runs,
+            "walker_hits": s.walker_hits,
         }
 
     def add_vehicle(
@@ -208,7 +237,31 @@ class SimWorld:
             raise KeyError(f"no background vehicle with id {vehicle_id}")
         self.traffic.fleet.desired[slot[0]] = speed_ms
 
+    def add_walker(self, walkway: int, s: float = 0.0, *, forward: bool = True, speed_ms: float = 1.3) -> int:
+        """Place one more walker on a walkway (an index into the graph's walk_* arrays) at s metres along
+        it, walking towards its last point (forward) or its first; returns its id. For scenarios and tests."""
+        if self.walkers is None:
+            self.walkers = Walkers(WalkNetwork(self.graph, self.table))
+        walker_id = self.walkers.place(walkway, s, forward, speed_ms)
+        self.n_walkers = self.walkers.n
+        return walker_id
+
     # ----------------------------------------------------------------------------------- internals
+
+    def _step_walkers(self, walkers: Walkers, ego: Obstacle | None) -> list[CollisionEvent]:
+        """Move the walkers after the vehicles; count background vehicles newly touching one (walker_hits)
+        and report the ego's contacts with walkers (kind PEDESTRIAN)."""
+        fleet = self.traffic.fleet
+        walkers.step(self.dt, fleet, ego, self.walker_rng)
+        contacts = walkers.contacts(fleet, ego)
+        touching = {(int(walkers.ids[w]), int(fleet.ids[v])) for w, v in contacts.vehicles}
+        self._stats.walker_hits += len(touching - self._walker_contacts)
+        self._walker_contacts = touching
+        if ego is None:
+            return []
+        speed_kmh = ego.speed_ms * 3.6
+        kind = int(CollisionKind.PEDESTRIAN)
+        return [CollisionEvent(EGO_ID, int(walkers.ids[w]), kind, speed_kmh) for w in contacts.ego]
 
     def _apply_control(self, control: VehicleControl) -> None:
         self.applied = control.applied_after(self.applied, self.steer_smoothing)
@@ -234,7 +287,7 @@ class SimWorld:
             yaw, speed = self.ego.yaw_rad, self.ego.speed_ms
         else:
             ego_xy, yaw, speed = np.zeros(2), 0.0, 0.0
-        return WorldSnapshot(
+        snapshot = WorldSnapshot(
             time_s=self.time_s,
             frame=self.frame,
             ego_xy=ego_xy,
@@ -253,3 +306,11 @@ class SimWorld:
             signals=self.signal_states.copy(),
             has_ego=self.ego is not None,
         )
+        walkers = self.walkers
+        if walkers is not None and self.n_walkers:
+            snapshot.walker_ids = walkers.ids.copy()
+            snapshot.walker_xy = walkers.xy.copy()
+            snapshot.walker_yaw_rad = wrap_angle(walkers.yaw)
+            snapshot.walker_speed_ms = walkers.speed.copy()
+            snapshot.walker_extent = walkers.extent.copy()
+        return snapshot

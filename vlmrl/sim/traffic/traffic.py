@@ -95,9 +95,11 @@ class Traffic:
         rng: np.random.Generator,
         ego: Obstacle | None,
         signal_states: np.ndarray | None = None,
+        walker_gap: np.ndarray | None = None,
     ) -> TrafficEvents:
         """Advance all vehicles by dt; returns this step's events. `signal_states` (S,) SignalState
-        are the lights' states now (with stop_lines; None: no lights).
+        are the lights' states now (with stop_lines; None: no lights); `walker_gap` (N,) m is each
+        vehicle's gap to the walkers it must stop for (None: none), a stop line like a junction's.
 
         1. leaders: in lane coordinates, then the ego by geometry where lanes cannot place it;
         2. contact candidates, from the positions before the move;
@@ -123,6 +125,8 @@ class Traffic:
         line_gap = junction_control(
             fleet, self.table, leaders, self.params, self.idm, time_s, ego, grant, stops
         )
+        if walker_gap is not None:
+            line_gap = np.minimum(line_gap, walker_gap)
         moved = self._move(dt, leaders, line_gap)
         runs = 0 if stops is None else red_light_runs(stops, moved)
         respawned = self._pass_lane_ends(rng, ego)

@@ -242,3 +242,27 @@ def test_no_background_vehicle_hits_a_walker_on_town02_with_20_vehicles_and_30_w
     assert len(crossed) >= 10  # walkers did cross roads among the cars
     assert world.stats["walker_hits"] == 0
     assert world.stats["background_collisions"] == 0
+
+
+@pytest.mark.carla
+def test_carla_world_walkers_spawn_walk_respawn_on_reset_and_go_on_close():
+    """Against a real CARLA server (VLMRL_CARLA_HOST, as tests/test_carla_server.py); skipped without one."""
+    server = pytest.importorskip("test_carla_server")
+    if not server.HOST or server.answers(server.HOST, server.PORT, 5.0) is None:
+        pytest.skip("no CARLA server (set VLMRL_CARLA_HOST) to spawn walkers on")
+    world = server.open_world()
+    try:
+        world.set_pedestrians(5)
+        for _ in range(30):
+            snap = world.step(None)
+        ids = snap.walker_ids.tolist()
+        assert 0 < len(ids) <= 5 and not set(ids) & set(snap.actor_ids.tolist())
+        assert snap.walker_xy.shape == (len(ids), 2) and np.all(snap.walker_extent > 0.0)
+        assert snap.walker_speed_ms.max() > 0.0  # their controllers walk them
+        world.reset(1)
+        assert 0 < len(world.step(None).walker_ids) <= 5  # the same number asked for again
+        assert server.live(ids) == []  # the old ones (and their controllers) destroyed
+        ours = world.actors.ids()
+    finally:
+        world.close()
+    assert server.live(ours) == []

@@ -12,7 +12,8 @@ from typing import Any
 
 from vlmrl.carla.client import carla_module
 
-ROLES = ("sensor", "ego", "background")  # destruction order: sensors before what they are attached to
+# Destruction order: sensors and walker controllers before what they are attached to or steer.
+ROLES = ("sensor", "controller", "ego", "background", "walker")
 
 
 @dataclass
@@ -25,7 +26,7 @@ class Spawned:
 
 
 class SpawnedActors:
-    """The actors of one world by id, with their roles (sensor, ego, background)."""
+    """The actors of one world by id, with their roles (sensor, controller, ego, background, walker)."""
 
     def __init__(self) -> None:
         self._by_id: dict[int, Spawned] = {}
@@ -55,7 +56,7 @@ class SpawnedActors:
         return len(self._by_id)
 
     def destroy_order(self, role: str | None = None) -> list[int]:
-        """Ids to destroy (of one role, or all), sensors first, then the ego, then background vehicles."""
+        """Ids to destroy (of one role, or all) in ROLES order: sensors and walker controllers first."""
         roles = ROLES if role is None else (role,)
         return [s.actor_id for r in roles for s in self._by_id.values() if s.role == r]
 
@@ -65,11 +66,12 @@ class SpawnedActors:
         return [command.DestroyActor(actor_id) for actor_id in self.destroy_order(role)]
 
     def destroy(self, client: Any, role: str | None = None) -> None:
-        """Stop our sensors, destroy the actors (of one role) in one batch and forget those the server
-        destroyed or no longer has; RuntimeError (a lost server) leaves every id registered for a retry."""
+        """Stop our sensors and walker controllers, destroy the actors (of one role) in one batch and forget
+        those the server destroyed or no longer has; RuntimeError (a lost server) leaves every id registered
+        for a retry."""
         for actor_id in self.destroy_order(role):
             spawned = self._by_id[actor_id]
-            if spawned.role == "sensor" and spawned.actor is not None:
+            if spawned.role in ("sensor", "controller") and spawned.actor is not None:
                 with contextlib.suppress(RuntimeError):
                     spawned.actor.stop()
         ids = self.destroy_order(role)

@@ -3,8 +3,9 @@
 One world holds one server connection: synchronous mode at 15 fps (fixed delta, restored on close), the
 town (a CARLA level by name, or our .xodr through `generate_opendrive_world`), the ego
 (`vehicle.tesla.model3`, role `hero`) with collision and lane-invasion sensors and optionally the
-reference's top-down RGB camera, and background vehicles on the Traffic Manager's autopilot (its own
-port, synchronous, seeded, hybrid physics). Snapshots carry the same values the embedded simulator
+reference's top-down RGB camera, background vehicles on the Traffic Manager's autopilot (its own
+port, synchronous, seeded, hybrid physics), and walkers (set_pedestrians) steered by CARLA's AI walker
+controllers on the town's pedestrian navigation. Snapshots carry the same values the embedded simulator
 gives: box centres, yaws in radians, collision events with partner id and kind, the off-road flag by
 the simulator's rule on the same LaneGraph, and traffic-light states in the graph's signal order.
 
@@ -41,8 +42,10 @@ from vlmrl.carla.sensors import (
 from vlmrl.carla.server import CarlaServer, carla_root, is_local
 from vlmrl.config import CarlaConfig
 from vlmrl.core.errors import UserError, WorldConnectionLost
+from vlmrl.core.geometry import to_ego_frame
 from vlmrl.core.graph import LaneGraph
-from vlmrl.core.world import CollisionEvent, EgoParams, SignalState, VehicleControl, WorldSnapshot
+from vlmrl.core.state import CollisionKind
+from vlmrl.core.world import EGO_ID, CollisionEvent, EgoParams, SignalState, VehicleControl, WorldSnapshot
 from vlmrl.maps.source import MapSource, resolve_map
 
 DT = 1.0 / 15.0
@@ -55,6 +58,11 @@ BACKGROUND_BLUEPRINTS = (
     "vehicle.audi.tt",
     "vehicle.chevrolet.impala",
 )  # the reference's
+WALKER_BLUEPRINTS = "walker.pedestrian.*"
+WALKER_CONTROLLER = "controller.ai.walker"
+WALKER_SPEED_RANGE_MS = (1.0, 1.6)  # each walker's pace, drawn uniformly (as the simulator's walkers)
+WALKER_CROSS_FACTOR = 0.1  # share of walkers CARLA's navigation lets cross roads
+WALKER_IDLE_S = 3.0  # a walker standing this long (arrived, or stuck) is sent to a new destination
 CAMERA_MOUNT_M = (
     5.2,
     -1.6,
@@ -111,6 +119,19 @@ class _Vehicle:
     speed_ms: float = 0.0
 
 
+@dataclass
+class _Walker:
+    """A walker's handle, its AI controller's, box half extents (m), last pose and standing time."""
+
+    actor: Any
+    controller: Any
+    extent: np.ndarray  # float64 (2,) half length, half width, m
+    xy: np.ndarray  # float64 (2,) box centre, m
+    yaw_rad: float
+    speed_ms: float = 0.0
+    idle_s: float = 0.0
+
+
 class CarlaWorld:
     """A World on a CARLA server. `map_source` is env.map (a shipped town or an .xodr) unless carla.town
     names a CARLA level; `rank` picks env k's server and Traffic Manager ports for parallel envs."""
@@ -148,6 +169,7 @@ class CarlaWorld:
         self.reconnects = 0
         self.lane_invasions: list[tuple[str, ...]] = []  # marking types the ego crossed on the last step
         self.n_vehicles = 0
+        self.n_walkers = 0
         self.time_s, self.frame, self.server_frame = 0.0, 0, 0
         self.applied = VehicleControl()
         self._original_settings: Any = None
@@ -159,6 +181,7 @@ class CarlaWorld:
         self._ego_offset = np.zeros(2)
         self._ego_extent = np.array([self.ego_params.half_length_m, self.ego_params.half_width_m])
         self._vehicles: dict[int, _Vehicle] = {}
+        self._walkers: dict[int, _Walker] = {}
         self._settled_after_frame = 0  # static contacts up to this server frame are the spawn's drop
         self._closed = False
         try:
@@ -171,10 +194,12 @@ class CarlaWorld:
     # ------------------------------------------------------------------------------------- protocol
 
     def reset(self, seed: int | None) -> None:
-        """Re-seed, destroy every actor we spawned (the ego too), respawn the background vehicles."""
-        main, respawn, tm = np.random.SeedSequence(seed).spawn(3)
+        """Re-seed, destroy every actor we spawned (the ego too), respawn the background vehicles and
+        walkers."""
+        main, respawn, tm, walking = np.random.SeedSequence(seed).spawn(4)
         self.rng = np.random.default_rng(main)
         self._respawn_rng = np.random.default_rng(respawn)
+        self._walker_rng = np.random.default_rng(walking)
         self._tm_seed = int(tm.generate_state(1)[0] % (2**31 - 1))
         self._guard(self._reset_actors)
         self.time_s, self.frame = 0.0, 0
@@ -190,6 +215,14 @@ class CarlaWorld:
             raise ValueError(f"n_vehicles must be >= 0, got {n_vehicles}")
         self.n_vehicles = int(n_vehicles)
         self._guard(self._replace_background)
+
+    def set_pedestrians(self, n_walkers: int) -> None:
+        """Replace the walkers by n_walkers new ones at random places of the town's pedestrian navigation
+        (fewer where it has no place or the server refuses one), each walking to random destinations."""
+        if n_walkers < 0:
+            raise ValueError(f"n_walkers must be >= 0, got {n_walkers}")
+        self.n_walkers = int(n_walkers)
+        self._guard(self._replace_walkers)
 
     def step(self, control: VehicleControl | None) -> WorldSnapshot:
         """Apply the (steer-smoothed) control, tick the server once (1/15 s), read the snapshot."""
@@ -292,6 +325,8 @@ class CarlaWorld:
         self._ego_blueprint = library.find(EGO_BLUEPRINT)
         self._ego_blueprint.set_attribute("role_name", "hero")
         self._background_blueprints = [library.find(name) for name in BACKGROUND_BLUEPRINTS]
+        self._walker_blueprints = list(library.filter(WALKER_BLUEPRINTS))
+        self._controller_blueprint = library.find(WALKER_CONTROLLER)
         self._sensor_blueprints = {
             kind: library.find(kind)
             for kind in ("sensor.other.collision", "sensor.other.lane_invasion", "sensor.camera.rgb")
@@ -367,6 +402,7 @@ class CarlaWorld:
         self._forget_handles()
         self._open()
         self._spawn_background(self.n_vehicles, self.rng, self._ego_centre())
+        self._spawn_walkers(self.n_walkers, self.rng)
         if self._ego_pose is not None:
             x, y, yaw = self._ego_pose
             self._place_ego(x, y, math.degrees(yaw))
@@ -390,6 +426,7 @@ class CarlaWorld:
     def _forget_handles(self) -> None:
         self._ego = None
         self._vehicles.clear()
+        self._walkers.clear()
         self._collisions.clear()
         self._crossings.clear()
         self._camera.clear()
@@ -402,6 +439,7 @@ class CarlaWorld:
         self._ego_pose = None
         self.tm.set_random_device_seed(self._tm_seed)
         self._spawn_background(self.n_vehicles, self._respawn_rng, None)
+        self._spawn_walkers(self.n_walkers, self._walker_rng)
 
     def _replace_background(self) -> None:
         self.actors.destroy(self.client, "background")
@@ -455,6 +493,57 @@ class CarlaWorld:
                 np.array([box.location.x, box.location.y]),
                 self._centre(x, y, math.radians(yaw_deg), np.array([box.location.x, box.location.y])),
                 math.radians(yaw_deg),
+            )
+
+    def _replace_walkers(self) -> None:
+        self.actors.destroy(self.client, "controller")
+        self.actors.destroy(self.client, "walker")
+        self._walkers.clear()
+        self._spawn_walkers(self.n_walkers, self.rng)
+
+    def _spawn_walkers(self, n: int, rng: np.random.Generator) -> None:
+        """Spawn n walkers at random navigation points (CARLA's pedestrian seed drawn from rng), each with
+        an AI controller, started after one tick and sent to a random destination at its own pace."""
+        if n <= 0 or not self._walker_blueprints:
+            return
+        carla = carla_module()
+        command, world = carla.command, self.world
+        world.set_pedestrians_seed(int(rng.integers(2**31 - 1)))
+        world.set_pedestrians_cross_factor(WALKER_CROSS_FACTOR)
+        places = [p for p in (world.get_random_location_from_navigation() for _ in range(n)) if p is not None]
+        batch = []
+        for place in places:
+            blueprint = self._walker_blueprints[int(rng.integers(len(self._walker_blueprints)))]
+            if blueprint.has_attribute("is_invincible"):
+                blueprint.set_attribute("is_invincible", "false")
+            batch.append(command.SpawnActor(blueprint, carla.Transform(place)))
+        walker_ids = [int(r.actor_id) for r in self.client.apply_batch_sync(batch, False) if not r.error]
+        for walker_id in walker_ids:  # registered before the next request, which may fail
+            self.actors.add(walker_id, "walker")
+        controls = [command.SpawnActor(self._controller_blueprint, carla.Transform(), i) for i in walker_ids]
+        pairs = [
+            (walker_id, int(r.actor_id))
+            for walker_id, r in zip(walker_ids, self.client.apply_batch_sync(controls, False), strict=True)
+            if not r.error
+        ]
+        for _, controller_id in pairs:
+            self.actors.add(controller_id, "controller")
+        # The controllers need the walkers' first pose from the server before they start.
+        self.server_frame = int(world.tick(self.config.timeout_s))
+        handles = {a.id: a for a in world.get_actors([i for pair in pairs for i in pair])}
+        for walker_id, controller_id in pairs:
+            walker, controller = handles.get(walker_id), handles.get(controller_id)
+            if walker is None or controller is None:
+                continue
+            self.actors.add(walker_id, "walker", walker)
+            self.actors.add(controller_id, "controller", controller)
+            controller.start()
+            self._send_somewhere(controller)
+            controller.set_max_speed(float(rng.uniform(*WALKER_SPEED_RANGE_MS)))
+            box = walker.bounding_box
+            x, y, yaw = pose_of(walker.get_transform())
+            self._walkers[walker_id] = _Walker(
+                walker, controller, np.array([box.extent.x, box.extent.y]), np.array([x, y]), yaw
             )
 
     def _place_ego(self, x: float, y: float, yaw_deg: float) -> WorldSnapshot:
@@ -549,6 +638,7 @@ class CarlaWorld:
             x, y, yaw = pose_of(state.get_transform())
             vehicle.xy = self._centre(x, y, yaw, vehicle.offset)
             vehicle.yaw_rad, vehicle.speed_ms = yaw, speed_ms(state.get_velocity())
+        self._update_walkers(snapshot)
         collisions: list[CollisionEvent] = []
         if self._ego is not None:
             state = snapshot.find(self._ego.id)
@@ -563,15 +653,57 @@ class CarlaWorld:
             self.lane_invasions = self._crossings.take(self.server_frame)
         return self._snapshot(collisions, self._off_road())
 
+    def _update_walkers(self, snapshot: Any) -> None:
+        """Walkers' poses from the server's snapshot (gone ones forgotten); one standing WALKER_IDLE_S is
+        sent to a new random destination."""
+        for walker_id in list(self._walkers):
+            state = snapshot.find(walker_id)
+            if state is None:
+                self._walkers.pop(walker_id)
+                self.actors.discard(walker_id)
+                continue
+            walker = self._walkers[walker_id]
+            x, y, walker.yaw_rad = pose_of(state.get_transform())
+            walker.xy, walker.speed_ms = np.array([x, y]), speed_ms(state.get_velocity())
+            walker.idle_s = walker.idle_s + self.dt if walker.speed_ms < 0.05 else 0.0
+            if walker.idle_s >= WALKER_IDLE_S:
+                self._send_somewhere(walker.controller)
+                walker.idle_s = 0.0
+
+    def _send_somewhere(self, controller: Any) -> None:
+        """Give a walker's AI controller a random destination on the navigation (none found: it stays)."""
+        destination = self.world.get_random_location_from_navigation()
+        if destination is not None:
+            controller.go_to_location(destination)
+
     @staticmethod
     def _centre(x: float, y: float, yaw_rad: float, offset: np.ndarray) -> np.ndarray:
         """The box centre (2,) m of an actor whose origin is (x, y) m, yaw in radians."""
         return box_centres(np.array([[x, y]]), np.array([yaw_rad]), offset.reshape(1, 2))[0]
 
     def _ego_collisions(self) -> list[CollisionEvent]:
-        """This tick's ego collision events (static contacts while a fresh spawn settles left out)."""
+        """This tick's ego collision events (static contacts while a fresh spawn settles left out). Walkers
+        count as PEDESTRIAN partners by id, from the sensor or from box contact (AI-controlled walkers
+        have their collisions turned off by CARLA, so the sensor may miss them)."""
         contacts = self._collisions.take(self.server_frame)
-        return collision_events(contacts, 3.6 * self._ego_speed, self._settled_after_frame)
+        speed_kmh = 3.6 * self._ego_speed
+        hit = {c.other_id for c in contacts if c.other_type.startswith("walker.")} | self._touching_walkers()
+        others = [c for c in contacts if not c.other_type.startswith("walker.")]
+        kind = int(CollisionKind.PEDESTRIAN)
+        walkers = [CollisionEvent(EGO_ID, walker_id, kind, speed_kmh) for walker_id in sorted(hit)]
+        return collision_events(others, speed_kmh, self._settled_after_frame) + walkers
+
+    def _touching_walkers(self) -> set[int]:
+        """Ids of our walkers whose box overlaps the ego's (the walker's box taken square to the ego)."""
+        if not self._walkers or self._ego_pose is None:
+            return set()
+        ids = list(self._walkers)
+        xy = np.array([self._walkers[i].xy for i in ids])
+        reach = np.array([self._walkers[i].extent.max() for i in ids])
+        x, y, yaw = self._ego_pose
+        local = np.abs(to_ego_frame(xy, np.array([x, y]), yaw))
+        touching = (local[:, 0] < self._ego_extent[0] + reach) & (local[:, 1] < self._ego_extent[1] + reach)
+        return {ids[k] for k in np.flatnonzero(touching)}
 
     # ---------------------------------------------------------------------------------- snapshot
 
@@ -592,6 +724,8 @@ class CarlaWorld:
     def _snapshot(self, collisions: list[CollisionEvent], off_road: bool) -> WorldSnapshot:
         ids = sorted(self._vehicles)
         vehicles = [self._vehicles[i] for i in ids]
+        walker_ids = sorted(self._walkers)
+        walkers = [self._walkers[i] for i in walker_ids]
         if self._ego_pose is not None:
             x, y, yaw = self._ego_pose
             ego_xy = np.array([x, y])
@@ -614,5 +748,10 @@ class CarlaWorld:
             collisions=collisions,
             off_road=off_road,
             signals=self._signals(),
+            walker_ids=np.array(walker_ids, dtype=np.int64),
+            walker_xy=np.array([w.xy for w in walkers], dtype=np.float64).reshape(-1, 2),
+            walker_yaw_rad=np.array([w.yaw_rad for w in walkers], dtype=np.float64),
+            walker_speed_ms=np.array([w.speed_ms for w in walkers], dtype=np.float64),
+            walker_extent=np.array([w.extent for w in walkers], dtype=np.float64).reshape(-1, 2),
             has_ego=self._ego_pose is not None,
         )

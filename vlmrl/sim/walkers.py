@@ -38,7 +38,10 @@ MOVING_MS = 0.5  # slower vehicles see the walker in time and stop (they are no 
 YIELD_REACH_M = 2.0  # vehicles keep yielding until a walker is this far past their lane centre line
 IN_LANE_M = 1.5  # a walker this close to a lane's centre line (a car's half width + its own) is in it
 NEXT_LANE_M = 2.5  # a walker on a crossing checks the lanes within this distance ahead before walking on
-CONTACT_CLEARANCE_M = 0.2  # a walker does not step closer than this to a vehicle's box
+CONTACT_CLEARANCE_M = 0.1  # a walker does not step closer than this to a vehicle's box
+STOP_MARGIN_M = 0.4  # a vehicle stopping for a walker leaves this much more room than that
+CORNER_HALF_WIDTH_M = 1.1  # a vehicle's half width, for how far its front corners reach at an angle
+MIN_SINE = 0.3  # lanes meeting a crossing at a shallower angle are counted as meeting it at this one
 _NO_HITS = np.zeros(0, dtype=np.int64)
 PATH_COLUMNS = 6  # lanes of a vehicle's path searched for crossings (>= 55 m ahead on Town02)
 
@@ -107,7 +110,7 @@ class WalkNetwork:
         seg_s = index_in_lane[starts] * SPACING_M
         seg_lane = lane_of[starts]
         real = seg_len > 1e-9
-        hits: list[list[tuple[int, float, float]]] = [[] for _ in range(self.n_edges)]
+        hits: list[list[tuple[int, float, float, float]]] = [[] for _ in range(self.n_edges)]
         for e in np.flatnonzero(self.crossing).tolist():
             lo = int(self.offset[e])
             line = self.xy[lo : lo + int(self.last_segment[e]) + 2]
@@ -127,13 +130,17 @@ class WalkNetwork:
                 step = float(np.hypot(d[0], d[1]))
                 for k in np.flatnonzero(ok & (t >= 0.0) & (t < 1.0) & (u >= 0.0) & (u < 1.0)).tolist():
                     lane_s = float(near_s[k] + u[k] * near_len[k])
-                    hits[e].append((int(near_lane[k]), lane_s, (j - lo) * SPACING_M + float(t[k]) * step))
+                    along_edge = (j - lo) * SPACING_M + float(t[k]) * step
+                    cos_angle = abs(float(d @ near_seg[k])) / (step * float(near_len[k]))
+                    hits[e].append((int(near_lane[k]), lane_s, along_edge, _clearance(cos_angle)))
         self.hit_start = np.cumsum([0, *(len(h) for h in hits)], dtype=np.int64)  # int64 (E+1,)
         flat = [h for per_edge in hits for h in per_edge]
         self.hit_lane = np.array([h[0] for h in flat], dtype=np.int64)  # int64 (H,)
         self.hit_lane_s = np.array([h[1] for h in flat], dtype=np.float64)  # float64 (H,) m along the lane
         # float64 (H,) m along the crossing
         self.hit_edge_s = np.array([h[2] for h in flat], dtype=np.float64)
+        # float64 (H,) m: how far before the point a vehicle's front stops so its corners clear the walker
+        self.hit_clear_m = np.array([h[3] for h in flat], dtype=np.float64)
         self.hit_count = np.diff(self.hit_start)  # int64 (E,) lane crossings of each walkway
         self.edge_hits = [
             np.arange(a, b) for a, b in zip(self.hit_start[:-1], self.hit_start[1:], strict=True)
@@ -232,7 +239,7 @@ class Walkers:
         hit = hit[ahead > -YIELD_REACH_M]
         if hit.size == 0:
             return None
-        gap = self._gaps_to(fleet, self.net.hit_lane[hit], self.net.hit_lane_s[hit])
+        gap = self._gaps_to(fleet, hit)
         return np.where(gap >= -0.5, np.maximum(gap, 0.0), np.inf).min(axis=(1, 2))
 
     def contacts(self, fleet: Fleet, ego: Obstacle | None) -> WalkerContacts:
@@ -353,7 +360,7 @@ class Walkers:
         hold = np.zeros(k, dtype=bool)
         check = (ahead > 0.0) & (ahead <= NEXT_LANE_M) & ~in_lane[owner]
         if check.any():
-            hold[owner[check][self._hit_threats(fleet, hit[check])]] = True
+            hold[owner[check][self._hit_threats(fleet, hit[check], standing=False)]] = True
         direction = np.where(self.forward[rows], 1.0, -1.0)[:, None] * self.net.unit[self.edge[rows]]
         here = self.xy[rows]
         if ego is not None and ego.speed_ms > MOVING_MS:
@@ -392,15 +399,20 @@ class Walkers:
             self._hits = (rows, owner, hit, ahead)
         return self._hits
 
-    def _hit_threats(self, fleet: Fleet, hits: np.ndarray) -> np.ndarray:
-        """Per lane crossing (H,) bool: a vehicle is on it, or moving and within its braking distance plus
-        GAP_MARGIN_M of it (it could not stop for a walker there)."""
+    def _hit_threats(self, fleet: Fleet, hits: np.ndarray, standing: bool = True) -> np.ndarray:
+        """Per lane crossing (H,) bool: a moving vehicle within its braking distance plus GAP_MARGIN_M of
+        it (it could not stop for a walker there), or one over it; with `standing`, also a standing one
+        over it (a walker at the kerb waits for it to leave, one out on the crossing does not: the
+        vehicle waits for the walker)."""
         if hits.size == 0:
             return np.zeros(0, dtype=bool)
-        gap = self._gaps_to(fleet, self.net.hit_lane[hits], self.net.hit_lane_s[hits])
+        gap = self._gaps_to(fleet, hits)
         braking = (fleet.speed**2 / (2.0 * STOP_DECEL_MS2) + fleet.speed * REACTION_S)[:, None, None]
         moving = (fleet.speed > MOVING_MS)[:, None, None]
-        on_it = (gap < 0.0) & (gap > -2.0 * (fleet.extent[:, 0, None, None] + WALKER_HALF_M))
+        passed = 2.0 * fleet.extent[:, 0, None, None] + self.net.hit_clear_m[hits] + WALKER_HALF_M
+        on_it = (gap < 0.0) & (gap > -passed)  # its front beyond the stop point, its rear not past
+        if not standing:
+            on_it &= moving
         return np.asarray((on_it | (moving & (gap >= 0.0) & (gap < braking + GAP_MARGIN_M))).any(axis=(0, 1)))
 
     @staticmethod
@@ -419,10 +431,20 @@ class Walkers:
             distance - ego.extent[0] - WALKER_HALF_M < braking + GAP_MARGIN_M
         )
 
-    def _gaps_to(self, fleet: Fleet, lane: np.ndarray, lane_s: np.ndarray) -> np.ndarray:
-        """Gap (N,C,H) m from each vehicle's front bumper to a walker at each (lane, s) along the first
-        PATH_COLUMNS lanes of its path (inf where the lane is not there; negative once the front passed)."""
+    def _gaps_to(self, fleet: Fleet, hits: np.ndarray) -> np.ndarray:
+        """Gap (N,C,H) m from each vehicle's front bumper to where it stops for a walker at each lane
+        crossing (hit_clear_m before it), along the first PATH_COLUMNS lanes of its path (inf where the
+        lane is not there; negative once the front is past that place)."""
+        net = self.net
         path = fleet.path[:, :PATH_COLUMNS, None]
-        along = fleet.path_start[:, :PATH_COLUMNS, None] + lane_s[None, None, :] - fleet.s[:, None, None]
-        gap = along - (fleet.extent[:, 0] + WALKER_HALF_M)[:, None, None]
-        return np.where((path == lane[None, None, :]) & fleet.active[:, None, None], gap, np.inf)
+        along = fleet.path_start[:, :PATH_COLUMNS, None] + net.hit_lane_s[hits] - fleet.s[:, None, None]
+        gap = along - fleet.extent[:, 0, None, None] - net.hit_clear_m[hits]
+        return np.where((path == net.hit_lane[hits]) & fleet.active[:, None, None], gap, np.inf)
+
+
+def _clearance(cos_angle: float) -> float:
+    """How far (m) before a lane crossing a vehicle's front must stop for its front corners to stay
+    CONTACT_CLEARANCE_M + STOP_MARGIN_M clear of a walker there, the lane meeting the crossing at an angle
+    whose cosine (between their directions) is given (0: square)."""
+    sine = max(math.sqrt(max(1.0 - cos_angle * cos_angle, 0.0)), MIN_SINE)
+    return (WALKER_HALF_M + CONTACT_CLEARANCE_M + STOP_MARGIN_M + CORNER_HALF_WIDTH_M * cos_angle) / sine

@@ -201,6 +201,43 @@ def test_an_ego_driven_into_a_walker_reports_a_pedestrian_collision_with_its_id(
     assert walker >= 1_000_000 and events[0].speed_kmh > 10.0
 
 
+def _kerb_walker(world, crossing: int, end: int) -> int:
+    """A walker on a sidewalk 1 m before end (0: first, 1: last point) of a crossing, walking to it."""
+    graph = world.graph
+    node = int(graph.walk_nodes[crossing, end])
+    at_node = np.flatnonzero((graph.walk_nodes == node).any(1))
+    sidewalk = next(int(e) for e in at_node if not graph.walk_crossing[e])
+    ends_here = bool(graph.walk_nodes[sidewalk, 1] == node)
+    length = float(np.linalg.norm(np.diff(_walkway(graph, sidewalk), axis=0), axis=1).sum())
+    return world.add_walker(sidewalk, length - 1.0 if ends_here else 1.0, forward=ends_here)
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 1.0, 2.0, 3.0, 4.0, 5.0])
+def test_walkers_never_step_in_front_of_an_ego_that_drives_through_at_30_kmh(monkeypatch, delay_s):
+    import vlmrl.sim.walkers as walkers_module
+    from vlmrl.core.state import CollisionKind
+    from vlmrl.core.world import VehicleControl
+
+    monkeypatch.setattr(walkers_module, "CROSS_PROBABILITY", 1.0)
+    world = _town02_world()
+    crossing, _, approach, along_crossing = _crossing_and_approach(world)
+    net_length = float(np.linalg.norm(np.diff(_walkway(world.graph, crossing), axis=0), axis=1).sum())
+    near_end = 0 if along_crossing < net_length / 2 else 1  # the kerb closest to the ego's lane
+    xy, yaw = world.graph.lane_point(approach, world.graph.lane_length_m[approach] - 40.0)
+    snap = world.spawn_ego(float(xy[0]), float(xy[1]), float(np.degrees(yaw)))
+    walker, pedestrian_hits, crossed = None, 0, False
+    for k in range(int(9.0 / world.dt)):
+        if walker is None and k * world.dt >= delay_s:
+            walker = _kerb_walker(world, crossing, near_end)
+        throttle = float(np.clip(0.5 * (8.3 - snap.ego_speed_ms), 0.0, 1.0))
+        snap = world.step(VehicleControl(throttle=throttle))  # the ego never brakes for anyone
+        pedestrian_hits += sum(e.other_kind == int(CollisionKind.PEDESTRIAN) for e in snap.collisions)
+        if walker is not None:
+            crossed |= bool(world.walkers.edge[np.flatnonzero(world.walkers.ids == walker)[0]] == crossing)
+    assert pedestrian_hits == 0
+    assert crossed  # it did cross, before or after the ego
+
+
 def test_walkers_are_seeded_and_leave_the_vehicles_streams_alone():
     from vlmrl.sim.world import SimWorld
 

@@ -371,13 +371,16 @@ class Walkers:
         dx = fleet.xy[None, :, 0] - nxt[:, None, 0]
         dy = fleet.xy[None, :, 1] - nxt[:, None, 1]
         near_w, near_v = ((dx * dx + dy * dy < reach * reach) & fleet.active[None, :]).nonzero()
+        xy, yaw, ext = fleet.xy[near_v], fleet.yaw[near_v], fleet.extent[near_v]
         if ego is not None:
-            near_w = np.concatenate([near_w, np.arange(k)])
-            xy = np.concatenate([fleet.xy[near_v], np.broadcast_to(ego.xy, (k, 2))])
-            yaw = np.concatenate([fleet.yaw[near_v], np.full(k, ego.yaw_rad)])
-            ext = np.concatenate([fleet.extent[near_v], np.broadcast_to(ego.extent, (k, 2))])
-        else:
-            xy, yaw, ext = fleet.xy[near_v], fleet.yaw[near_v], fleet.extent[near_v]
+            ego_reach = math.hypot(ego.extent[0], ego.extent[1]) + grown * math.sqrt(2.0)
+            by_ego = np.flatnonzero(((nxt - ego.xy) ** 2).sum(axis=1) < ego_reach * ego_reach)
+            if by_ego.size:
+                m = by_ego.size
+                near_w = np.concatenate([near_w, by_ego])
+                xy = np.concatenate([xy, np.broadcast_to(ego.xy, (m, 2))])
+                yaw = np.concatenate([yaw, np.full(m, ego.yaw_rad)])
+                ext = np.concatenate([ext, np.broadcast_to(ego.extent, (m, 2))])
         if near_w.size:
             box = np.full((near_w.size, 2), grown)
             touch = boxes_overlap(nxt[near_w], self.yaw[rows][near_w], box, xy, yaw, ext)

@@ -212,8 +212,9 @@ class Autopilot:
         return max(float(gaps[k]), 0.0), lead_speed
 
     def _walker_gap(self, snap, progress_m: float, window: np.ndarray) -> float:
-        """Bumper gap (m, along the route) to the nearest walker in the ego's path ahead, now or within
-        WALKER_HORIZON_S at its speed; inf when there is none."""
+        """Bumper gap (m, along the route) to the nearest walker in the ego's path ahead of its front, now or
+        within WALKER_HORIZON_S at its speed; inf when there is none (a walker beside the car waits for it
+        to pass, and the car's own width never sweeps over it)."""
         if len(snap.walker_ids) == 0 or not window.any():
             return np.inf
         assert self._plan is not None  # set by __call__ before any step
@@ -229,7 +230,8 @@ class Autopilot:
             dist = np.linalg.norm(where[:, None, :] - route[None, :, :], axis=2)  # (W, K)
             closest = np.argmin(dist, axis=1)
             ahead = route_s[closest]
-            inside = (dist[np.arange(len(where)), closest] < corridor) & (ahead > progress_m)
+            beyond_front = ahead > progress_m + float(snap.ego_extent[0])  # one beside the car waits for it
+            inside = (dist[np.arange(len(where)), closest] < corridor) & beyond_front
             if inside.any():
                 gaps = ahead[inside] - progress_m - extent[inside, 0] - float(snap.ego_extent[0])
                 gap = min(gap, max(float(gaps.min()), 0.0))
@@ -280,7 +282,8 @@ class Autopilot:
     def _crossing_busy(self, snap, lanes: np.ndarray, path: np.ndarray, queue_heads: bool) -> bool:
         """Whether a vehicle is about to take a connector conflicting with the ego's `lanes`, or is on one and
         has yet to clear the ego's `path` through the junction (one already past it does not block).
-        `queue_heads`: also wait for vehicles standing at a conflicting entry (they may go any moment)."""
+        `queue_heads`: also wait for vehicles standing at a conflicting entry (they may go any moment).
+        A vehicle before a connector whose light is red is no threat: background vehicles obey lights."""
         if len(snap.actor_xy) == 0:
             return False
         conflicting = self._conflict[lanes].any(axis=0)
@@ -296,9 +299,14 @@ class Autopilot:
             remaining = graph.lane_length_m[lane] - s
             if remaining > (self.params.junction_watch_m if is_moving else QUEUE_HEAD_M * queue_heads):
                 continue
-            if any(conflicting[nxt] for nxt in graph.successors[lane]):
+            if any(conflicting[nxt] and not self._held_by_red(snap, nxt) for nxt in graph.successors[lane]):
                 return True
         return False
+
+    def _held_by_red(self, snap, connector: int) -> bool:
+        """Whether a red light governs entering `connector` now: vehicles before it stop (they obey)."""
+        signal = int(self._lane_signal[connector])
+        return signal >= 0 and int(snap.signals[signal]) == SignalState.RED
 
     def _still_crossing(self, lane: int, rear_s: float, path: np.ndarray) -> bool:
         """Whether the rest of `lane` from `rear_s` (a vehicle's rear) comes within CROSSING_CLEARANCE_M of `path`."""

@@ -1,4 +1,4 @@
-"""Pedestrians: walkways from the maps (vlmrl.maps.sidewalks) and walkers in the simulator (vlmrl.sim.walkers)."""
+"""Pedestrians: walkways from the maps (vlmrl.maps.sidewalks) and walkers in the simulator (sim.walkers)."""
 
 import numpy as np
 import pytest

@@ -29,9 +29,7 @@ SPEED_RANGE_MS = (1.0, 1.6)  # each walker's pace, drawn uniformly
 CROSS_PROBABILITY = 0.4  # a walker at a node where a crossing starts takes it with this chance
 PATIENCE_S = 40.0  # a walker waiting this long for a gap walks on along a sidewalk instead
 SPACING_M = 0.5  # walkways are resampled at this step for one-look-up poses
-STOP_DECEL_MS2 = (
-    3.0  # braking a vehicle is counted on to use for a walker (IDM's comfortable 2.5, a bit more)
-)
+STOP_DECEL_MS2 = 3.0  # braking a vehicle is counted on to use for a walker (a bit over IDM's comfortable)
 REACTION_S = 0.5  # time a vehicle takes to start braking
 GAP_MARGIN_M = 3.0  # a moving vehicle must be able to stop this far before a walker's lane crossing
 MOVING_MS = 0.5  # slower vehicles see the walker in time and stop (they are no threat)
@@ -42,8 +40,9 @@ CONTACT_CLEARANCE_M = 0.1  # a walker does not step closer than this to a vehicl
 STOP_MARGIN_M = 0.4  # a vehicle stopping for a walker leaves this much more room than that
 CORNER_HALF_WIDTH_M = 1.1  # a vehicle's half width, for how far its front corners reach at an angle
 MIN_SINE = 0.3  # lanes meeting a crossing at a shallower angle are counted as meeting it at this one
-_NO_HITS = np.zeros(0, dtype=np.int64)
+COMMITTED_M = 0.5  # a vehicle whose front is this far past where it would stop goes on (walkers wait)
 PATH_COLUMNS = 6  # lanes of a vehicle's path searched for crossings (>= 55 m ahead on Town02)
+_NO_HITS = np.zeros(0, dtype=np.int64)
 
 
 class WalkNetwork:
@@ -174,9 +173,8 @@ class Walkers:
             raise ValueError("this map has no sidewalks to put walkers on")
         edge = rng.choice(net.sidewalks, size=n, p=net.sidewalk_weight) if n else np.zeros(0, np.int64)
         self.ids = WALKER_ID_BASE + np.arange(n, dtype=np.int64)  # int64 (W,)
-        self.edge = np.asarray(
-            edge, dtype=np.int64
-        )  # int64 (W,) walkway walked (waiting: the one arrived by)
+        # int64 (W,) walkway walked (while waiting: the one it arrived by)
+        self.edge = np.asarray(edge, dtype=np.int64)
         self.s = rng.uniform(0.0, 1.0, n) * net.length[self.edge]  # float64 (W,) m along the walkway
         self.forward = rng.random(n) < 0.5  # bool (W,) walking towards the walkway's last point
         self.pace = rng.uniform(*SPEED_RANGE_MS, n)  # float64 (W,) m/s, walking speed
@@ -240,7 +238,7 @@ class Walkers:
         if hit.size == 0:
             return None
         gap = self._gaps_to(fleet, hit)
-        return np.where(gap >= -0.5, np.maximum(gap, 0.0), np.inf).min(axis=(1, 2))
+        return np.where(gap >= -COMMITTED_M, np.maximum(gap, 0.0), np.inf).min(axis=(1, 2))
 
     def contacts(self, fleet: Fleet, ego: Obstacle | None) -> WalkerContacts:
         """Walkers whose boxes overlap a vehicle's or the ego's now."""

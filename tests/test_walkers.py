@@ -60,6 +60,27 @@ def test_generated_towns_get_walkways_along_their_road_edges(name):
     assert np.all(beyond > 1.0) and np.median(beyond) == pytest.approx(1.5, abs=0.2)
 
 
+def test_a_crosswalk_object_is_where_the_road_is_crossed(tmp_path):
+    from conftest import straight_road_xodr
+
+    corners = "".join(
+        f'<cornerLocal u="{u}" v="{v}" z="0"/>' for u, v in ((-1.5, -4), (1.5, -4), (1.5, 4), (-1.5, 4))
+    )
+    crosswalk = (
+        '<objects><object type="crosswalk" id="7" s="30" t="0" zOffset="0" hdg="0" roll="0" pitch="0" '
+        f'orientation="none" length="8" width="3" name="crosswalk"><outline>{corners}</outline></object></objects>'
+    )
+    path = tmp_path / "crosswalk.xodr"
+    path.write_text(straight_road_xodr().replace("</lanes>", "</lanes>" + crosswalk))
+    graph = load_map(path)
+    crossings = np.flatnonzero(graph.walk_crossing)
+    assert len(crossings) == 1
+    line = _walkway(graph, int(crossings[0]))
+    # Across the two 3.5 m lanes at s = 30, from one road-edge walkway (1.5 m beyond the edge) to the other.
+    np.testing.assert_allclose(line[:, 0], 30.0, atol=0.05)
+    np.testing.assert_allclose(sorted([line[0, 1], line[-1, 1]]), [-5.0, 5.0], atol=0.3)
+
+
 # ----------------------------------------------------------------------------------------- walkers
 
 

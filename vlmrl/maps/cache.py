@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 # Bump whenever the compiled arrays change meaning or layout, so stale caches are never read.
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 
 
 def cache_dir() -> Path:

@@ -2,10 +2,11 @@
 
 Sidewalks are the map's OpenDRIVE `sidewalk` lanes (CARLA's Town01/Town02 have them, junction corners
 included); a map without any (the generated grid towns) gets walkways along the edges of its drivable
-area, WALKWAY_OFFSET_M outside it. Crossings lie across every junction arm, CROSSING_INSET_M inside the
-junction from the road's end (so past the stop line, where CARLA's crosswalks are), from the sidewalk
-on one side to the sidewalk on the other. Walkways are cut where a crossing meets them; their ends
-meet at nodes, so walkers go from walkway to walkway through the nodes.
+area, WALKWAY_OFFSET_M outside it. Crossings are the map's OpenDRIVE crosswalk objects where it has any
+(CARLA's larger towns), else one across every junction arm, CROSSING_INSET_M inside the junction from
+the road's end (past the stop line, where CARLA's crosswalks are); each runs from the walkway on one
+side to the walkway on the other. Walkways are cut where a crossing meets them; their ends meet at
+nodes, so walkers go from walkway to walkway through the nodes.
 """
 
 from __future__ import annotations
@@ -33,7 +34,11 @@ def walkway_arrays(
     """The walkway arrays of a LaneGraph (walk_start, walk_points, walk_crossing, walk_nodes) from the
     parsed map `cmap`, its XML `root`, its lane sections' s ranges and the compiled lane arrays."""
     lines = _sidewalk_lines(cmap, root, sections) or _edge_lines(lanes)
-    crossings = [c for arm in _junction_arms(root, lanes) if (c := _crossing(arm, lines)) is not None]
+    spans = _crosswalk_spans(cmap, root) or [
+        (middle + CROSSING_INSET_M * into, np.array([-into[1], into[0]]))
+        for middle, into in _junction_arms(root, lanes)
+    ]
+    crossings = [c for origin, across in spans if (c := _crossing(origin, across, lines)) is not None]
     pieces, crossing_lines = _cut(lines, crossings)
     edges = [_resample(p) for p in pieces] + [_resample(c) for c in crossing_lines]
     is_crossing = np.array([False] * len(pieces) + [True] * len(crossing_lines), dtype=bool)
@@ -131,12 +136,31 @@ def _junction_arms(root: ET.Element, lanes: dict[str, np.ndarray]) -> list[tuple
     return arms
 
 
-def _crossing(arm: tuple[np.ndarray, np.ndarray], lines: list[np.ndarray]) -> tuple | None:
-    """The crossing of one junction arm: ((line, arc m), (line, arc m)) where rays across the road from
-    CROSSING_INSET_M inside the junction first meet a walkway on either side, or None without both."""
-    middle, direction = arm
-    origin = middle + CROSSING_INSET_M * direction
-    across = np.array([-direction[1], direction[0]])
+def _crosswalk_spans(cmap, root: ET.Element) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(centre (2,), unit direction across the road (2,)) of each OpenDRIVE crosswalk object: its outline
+    as CARLA places it in the world (carla.Map.get_crosswalks, one point per outline corner in the file's
+    order), across along the outline's long axis. None found when the outlines and the file disagree."""
+    counts = [
+        len(item.findall("outline/cornerLocal"))
+        for road in root.iter("road")
+        for item in road.iterfind("objects/object")
+        if item.get("type") == "crosswalk"
+    ]
+    points = np.array([(p.x, p.y) for p in cmap.get_crosswalks()], dtype=np.float64).reshape(-1, 2)
+    if not counts or min(counts) < 3 or sum(counts) != len(points):
+        return []
+    spans = []
+    for outline in np.split(points, np.cumsum(counts)[:-1]):
+        corners = np.unique(outline, axis=0)
+        centre = corners.mean(axis=0)
+        axis = np.linalg.svd(corners - centre)[2][0]  # the direction of the outline's largest extent
+        spans.append((centre, axis))
+    return spans
+
+
+def _crossing(origin: np.ndarray, across: np.ndarray, lines: list[np.ndarray]) -> tuple | None:
+    """The crossing through `origin`: ((line, arc m), (line, arc m)) where rays from it along +-across
+    (unit) first meet a walkway on either side, or None without both."""
     hits = [_first_hit(origin, side * across, lines) for side in (-1.0, 1.0)]
     if hits[0] is None or hits[1] is None:
         return None

@@ -53,8 +53,9 @@ BEV_CHANNELS = (
 EGO_CHANNEL = 7
 STOP_LINE_CHANNEL = "stop_lines"
 PEDESTRIAN_CHANNEL = "pedestrians"
-STOP_LINE_VALUES = ((SignalState.YELLOW, 120), (SignalState.RED, 255))  # drawn in this order: red wins
+STOP_LINE_VALUES = ((int(SignalState.YELLOW), 120), (int(SignalState.RED), 255))  # in this order: red wins
 STOP_LINE_WIDTH_M = 1.0
+STOP_LINE_REACH_MARGIN_M = 10.0  # lines whose end lies this far beyond the view's reach may still cross it
 MIN_WALKER_HALF_PX = 1.0  # a walker's box is drawn at least this many pixels to each side of its centre
 HISTORY_STEPS = (15, 10, 5, 0)  # steps back of each vehicle channel, oldest first
 ROUTE_WIDTH_M = 2.0
@@ -184,23 +185,31 @@ class BevRenderer:
         if self._lines is not None:
             if signal_states is None:
                 raise ValueError("a BEV with the stop-line channel needs the lights' signal_states")
-            self._draw_stop_lines(masks[self.channels.index(STOP_LINE_CHANNEL)], world_view, signal_states)
+            canvas = masks[self.channels.index(STOP_LINE_CHANNEL)]
+            self._draw_stop_lines(canvas, world_view, ego_xy, signal_states)
         if PEDESTRIAN_CHANNEL in self.channels and walkers is not None and len(walkers.xy):
             corners = apply_affine(world_view, walkers.corners(MIN_WALKER_HALF_PX / self.spec.pixels_per_m))
             pedestrians = masks[self.channels.index(PEDESTRIAN_CHANNEL)]
             fill_boxes([pedestrians], corners, np.zeros(len(corners), np.int64), 255)
         return masks
 
-    def _draw_stop_lines(self, canvas: np.ndarray, world_view: np.ndarray, signal_states: np.ndarray) -> None:
-        """The stop lines of red and yellow lights into `canvas` (the view clips the far ones)."""
+    def _draw_stop_lines(
+        self, canvas: np.ndarray, world_view: np.ndarray, ego_xy: np.ndarray, signal_states: np.ndarray
+    ) -> None:
+        """The stop lines of red and yellow lights within the view's reach into `canvas`."""
         assert self._lines is not None
+        offset = self._lines[:, 0] - ego_xy
+        reach = self.spec.reach_m + STOP_LINE_REACH_MARGIN_M
+        near = offset[:, 0] * offset[:, 0] + offset[:, 1] * offset[:, 1] < reach * reach
         states = np.asarray(signal_states, dtype=np.int64)[self._line_signal]
         thickness = max(1, round(STOP_LINE_WIDTH_M * self.spec.pixels_per_m))
         for state, value in STOP_LINE_VALUES:
-            chosen = self._lines[states == state]
-            if len(chosen) == 0:
+            chosen = near & (states == state)
+            if not chosen.any():
                 continue
-            px = np.round(apply_affine(world_view, chosen) * (1 << SUBPIXEL_BITS)).astype(np.int32)
+            px = np.round(apply_affine(world_view, self._lines[chosen]) * (1 << SUBPIXEL_BITS)).astype(
+                np.int32
+            )
             cv2.polylines(canvas, list(px), False, value, thickness, cv2.LINE_8, SUBPIXEL_BITS)
 
     def _route_window(self, route_xy: np.ndarray, ego_xy: np.ndarray) -> slice:

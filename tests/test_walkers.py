@@ -259,6 +259,38 @@ def test_walkers_never_step_in_front_of_an_ego_that_drives_through_at_30_kmh(mon
     assert crossed  # it did cross, before or after the ego
 
 
+@pytest.mark.parametrize("trigger_m", [14.0, 22.0])
+def test_a_heedless_walker_steps_out_in_front_of_the_ego_an_attentive_one_waits(trigger_m):
+    from vlmrl.core.state import CollisionKind
+    from vlmrl.core.world import VehicleControl
+
+    def drive(heedless: bool) -> tuple[list[int], int, float]:
+        world = _town02_world()
+        _, _, approach, _ = _crossing_and_approach(world)
+        length = world.graph.lane_length_m[approach]
+        at, yaw = world.graph.lane_point(approach, length - 15.0)
+        right = np.array([-np.sin(yaw), np.cos(yaw)])
+        xy, start_yaw = world.graph.lane_point(approach, length - 60.0)
+        snap = world.spawn_ego(float(xy[0]), float(xy[1]), float(np.degrees(start_yaw)))
+        walker, partners = None, []
+        for _ in range(int(16.0 / world.dt)):
+            if walker is None and snap.ego_speed_ms > 7.0 and np.linalg.norm(snap.ego_xy - at) < trigger_m:
+                # Across the ego's lane mid-block, from 3 m right of its centre line to 6 m left of it.
+                path = np.stack([at + 3.0 * right, at - 6.0 * right])
+                walker = world.add_crossing_walker(path, speed_ms=1.5, heedless=heedless)
+            throttle = float(np.clip(0.5 * (8.3 - snap.ego_speed_ms), 0.0, 1.0))
+            snap = world.step(VehicleControl(throttle=throttle))  # the ego never brakes
+            partners += [e.other_id for e in snap.collisions if e.other_kind == int(CollisionKind.PEDESTRIAN)]
+        assert walker is not None
+        w = int(np.flatnonzero(snap.walker_ids == walker)[0])
+        return partners, walker, float(np.linalg.norm(snap.walker_xy[w] - (at - 6.0 * right)))
+
+    partners, walker, _ = drive(heedless=True)
+    assert partners and set(partners) == {walker}
+    partners, _, left_to_go = drive(heedless=False)
+    assert partners == [] and left_to_go < 0.1  # it let the ego pass, then crossed and stands at the end
+
+
 def test_walkers_are_seeded_and_leave_the_vehicles_streams_alone():
     from vlmrl.sim.world import SimWorld
 

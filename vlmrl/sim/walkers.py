@@ -53,14 +53,41 @@ class WalkNetwork:
     """
 
     def __init__(self, graph, table: LaneTable) -> None:
-        start, points = graph.walk_start, graph.walk_points
-        n = len(graph.walk_crossing)
+        start = graph.walk_start
+        self._segments = _LaneSegments(table)
+        self._lines = [graph.walk_points[start[e] : start[e + 1]] for e in range(len(graph.walk_crossing))]
+        self._hits: list[list[tuple[int, float, float, float]]] = []
+        nodes = np.asarray(graph.walk_nodes, dtype=np.int64).reshape(-1, 2)
+        self._build(np.asarray(graph.walk_crossing, dtype=bool), nodes)
+
+    def add_crossing(self, points: np.ndarray) -> int:
+        """Append a crossing along the polyline `points` (K,2) m, with two nodes of its own (a walker
+        reaching its far end stands there); returns its walkway index. For scenarios and tests."""
+        line = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if len(line) < 2 or not np.isfinite(line).all():
+            raise ValueError(f"a crossing needs two or more finite points, got {line.tolist()}")
+        first = len(self.node_edges)
+        self._lines.append(line)
+        self._build(np.append(self.crossing, True), np.vstack([self.nodes, [[first, first + 1]]]))
+        return self.n_edges - 1
+
+    def pose(self, edge: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Position (...,2) and forward heading (...) at distance s along each walkway (clamped)."""
+        k = np.maximum(s, 0.0) * (1.0 / SPACING_M)
+        seg = np.minimum(k.astype(np.int64), self.last_segment[edge])
+        frac = np.minimum(k - seg, 1.0)
+        idx = self.offset[edge] + seg
+        return self.xy[idx] + self.dxy[idx] * frac[..., None], self.yaw[idx]
+
+    def _build(self, crossing: np.ndarray, nodes: np.ndarray) -> None:
+        """Every array from the walkway polylines, their crossing flags (E,) and end nodes (E,2); lane
+        crossings are found for walkways new since the last build only."""
+        n = len(self._lines)
         self.n_edges = n
-        self.crossing = np.asarray(graph.walk_crossing, dtype=bool)  # bool (E,)
-        self.nodes = np.asarray(graph.walk_nodes, dtype=np.int64).reshape(-1, 2)  # int64 (E,2)
+        self.crossing = crossing  # bool (E,)
+        self.nodes = nodes  # int64 (E,2)
         xy, length, counts = [], np.zeros(n), np.zeros(n, dtype=np.int64)
-        for e in range(n):
-            line = points[start[e] : start[e + 1]]
+        for e, line in enumerate(self._lines):
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
             length[e] = arc[-1]
             k = max(2, math.ceil(arc[-1] / SPACING_M) + 1)
@@ -77,63 +104,25 @@ class WalkNetwork:
         step_yaw = np.arctan2(self.dxy[:, 1], self.dxy[:, 0])
         self.yaw = step_yaw.copy()  # float64 (R,) rad, heading walking forward (last point: the previous)
         self.yaw[self.offset + counts - 1] = step_yaw[self.offset + counts - 2]
-        n_nodes = int(self.nodes.max()) + 1 if n else 0
+        n_nodes = int(nodes.max()) + 1 if n else 0
         self.node_edges: list[list[int]] = [[] for _ in range(n_nodes)]
         for e in range(n):
-            for node in set(self.nodes[e].tolist()):
+            for node in set(nodes[e].tolist()):
                 self.node_edges[node].append(e)
         ends = self.xy[self.offset + counts - 1] - self.xy[self.offset] if n else np.zeros((0, 2))
         span = np.maximum(np.hypot(ends[:, 0], ends[:, 1]), 1e-9)[:, None]
-        self.unit = np.where(self.crossing[:, None], ends / span, 0.0)  # float64 (E,2) crossings' direction
-        self.sidewalks = np.flatnonzero(~self.crossing)  # int64 sidewalk walkways
+        self.unit = np.where(crossing[:, None], ends / span, 0.0)  # float64 (E,2) crossings' direction
+        self.sidewalks = np.flatnonzero(~crossing)  # int64 sidewalk walkways
         weights = length[self.sidewalks]
         self.sidewalk_weight = weights / weights.sum() if weights.sum() > 0 else weights
-        self._lane_hits(table)
-
-    def pose(self, edge: np.ndarray, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Position (...,2) and forward heading (...) at distance s along each walkway (clamped)."""
-        k = np.maximum(s, 0.0) * (1.0 / SPACING_M)
-        seg = np.minimum(k.astype(np.int64), self.last_segment[edge])
-        frac = np.minimum(k - seg, 1.0)
-        idx = self.offset[edge] + seg
-        return self.xy[idx] + self.dxy[idx] * frac[..., None], self.yaw[idx]
-
-    def _lane_hits(self, table: LaneTable) -> None:
-        """Where each crossing's polyline meets lane centre lines (segment intersections)."""
-        lane_of = np.repeat(np.arange(table.n_lanes), table.last_segment + 2)
-        index_in_lane = np.arange(len(table.xy)) - table.offset[lane_of]
-        first = index_in_lane <= table.last_segment[lane_of]  # the point starts a segment of its lane
-        starts = np.flatnonzero(first)
-        seg_start, seg = table.xy[starts], table.dxy[starts]
-        seg_len = np.hypot(seg[:, 0], seg[:, 1])
-        seg_s = index_in_lane[starts] * SPACING_M
-        seg_lane = lane_of[starts]
-        real = seg_len > 1e-9
-        hits: list[list[tuple[int, float, float, float]]] = [[] for _ in range(self.n_edges)]
-        for e in np.flatnonzero(self.crossing).tolist():
-            lo = int(self.offset[e])
-            line = self.xy[lo : lo + int(self.last_segment[e]) + 2]
-            near = real & np.all(np.abs(seg_start - line.mean(axis=0)) < np.ptp(line, axis=0) + 1.0, axis=1)
-            near_start, near_seg = seg_start[near], seg[near]
-            near_s, near_len, near_lane = seg_s[near], seg_len[near], seg_lane[near]
-            for j in range(lo, lo + int(self.last_segment[e]) + 1):
-                a, d = self.xy[j], self.dxy[j]
-                rel = near_start - a
-                denom = d[0] * near_seg[:, 1] - d[1] * near_seg[:, 0]
-                ok = np.abs(denom) > 1e-12
-                safe = np.where(ok, denom, 1.0)
-                t = (
-                    rel[:, 0] * near_seg[:, 1] - rel[:, 1] * near_seg[:, 0]
-                ) / safe  # along the crossing step
-                u = (rel[:, 0] * d[1] - rel[:, 1] * d[0]) / safe  # along the lane's segment
-                step = float(np.hypot(d[0], d[1]))
-                for k in np.flatnonzero(ok & (t >= 0.0) & (t < 1.0) & (u >= 0.0) & (u < 1.0)).tolist():
-                    lane_s = float(near_s[k] + u[k] * near_len[k])
-                    along_edge = (j - lo) * SPACING_M + float(t[k]) * step
-                    cos_angle = abs(float(d @ near_seg[k])) / (step * float(near_len[k]))
-                    hits[e].append((int(near_lane[k]), lane_s, along_edge, _clearance(cos_angle)))
-        self.hit_start = np.cumsum([0, *(len(h) for h in hits)], dtype=np.int64)  # int64 (E+1,)
-        flat = [h for per_edge in hits for h in per_edge]
+        for e in range(len(self._hits), n):
+            self._hits.append(
+                self._segments.crossings_of(self.xy, self.dxy, self.offset[e], self.last_segment[e])
+                if crossing[e]
+                else []
+            )
+        self.hit_start = np.cumsum([0, *(len(h) for h in self._hits)], dtype=np.int64)  # int64 (E+1,)
+        flat = [h for per_edge in self._hits for h in per_edge]
         self.hit_lane = np.array([h[0] for h in flat], dtype=np.int64)  # int64 (H,)
         self.hit_lane_s = np.array([h[1] for h in flat], dtype=np.float64)  # float64 (H,) m along the lane
         # float64 (H,) m along the crossing
@@ -144,6 +133,48 @@ class WalkNetwork:
         self.edge_hits = [
             np.arange(a, b) for a, b in zip(self.hit_start[:-1], self.hit_start[1:], strict=True)
         ]
+
+
+class _LaneSegments:
+    """The segments of every lane's resampled centre line, for finding where a walkway crosses lanes."""
+
+    def __init__(self, table: LaneTable) -> None:
+        lane_of = np.repeat(np.arange(table.n_lanes), table.last_segment + 2)
+        index_in_lane = np.arange(len(table.xy)) - table.offset[lane_of]
+        starts = np.flatnonzero(index_in_lane <= table.last_segment[lane_of])  # points starting a segment
+        self.start, self.step = table.xy[starts], table.dxy[starts]  # float64 (G,2) m
+        self.length = np.hypot(self.step[:, 0], self.step[:, 1])  # float64 (G,) m
+        self.s = index_in_lane[starts] * SPACING_M  # float64 (G,) m along the lane at the start
+        self.lane = lane_of[starts]  # int64 (G,)
+
+    def crossings_of(
+        self, xy: np.ndarray, dxy: np.ndarray, offset: int, last_segment: int
+    ) -> list[tuple[int, float, float, float]]:
+        """(lane, m along the lane, m along the walkway, stop clearance m) where the resampled walkway
+        starting at `offset` (points xy, steps dxy) crosses a lane's centre line."""
+        line = xy[offset : offset + last_segment + 2]
+        near = (self.length > 1e-9) & np.all(
+            np.abs(self.start - line.mean(axis=0)) < np.ptp(line, axis=0) + 1.0, axis=1
+        )
+        start, seg, seg_len = self.start[near], self.step[near], self.length[near]
+        seg_s, seg_lane = self.s[near], self.lane[near]
+        found = []
+        for j in range(offset, offset + last_segment + 1):
+            a, d = xy[j], dxy[j]
+            rel = start - a
+            denom = d[0] * seg[:, 1] - d[1] * seg[:, 0]
+            ok = np.abs(denom) > 1e-12
+            safe = np.where(ok, denom, 1.0)
+            t = (rel[:, 0] * seg[:, 1] - rel[:, 1] * seg[:, 0]) / safe  # along the walkway's step
+            u = (rel[:, 0] * d[1] - rel[:, 1] * d[0]) / safe  # along the lane's segment
+            step = float(np.hypot(d[0], d[1]))
+            for k in np.flatnonzero(ok & (t >= 0.0) & (t < 1.0) & (u >= 0.0) & (u < 1.0)).tolist():
+                cos_angle = abs(float(d @ seg[k])) / (step * float(seg_len[k]))
+                along = (j - offset) * SPACING_M + float(t[k]) * step
+                found.append(
+                    (int(seg_lane[k]), float(seg_s[k] + u[k] * seg_len[k]), along, _clearance(cos_angle))
+                )
+        return found
 
 
 @dataclass(frozen=True, slots=True)
@@ -182,11 +213,13 @@ class Walkers:
         self.target = np.full(n, -1, dtype=np.int64)  # int64 (W,) crossing waited at, -1 = walking
         self.waited_s = np.zeros(n)  # float64 (W,) s waited at the crossing
         self.extent = np.full((n, 2), WALKER_HALF_M)  # float64 (W,2) m, half length and half width
+        self.heedless = np.zeros(n, dtype=bool)  # bool (W,) steps out without looking (scenarios' walkers)
         self._hits: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
         self._update_poses()
 
-    def place(self, edge: int, s: float, forward: bool, pace_ms: float) -> int:
-        """Add one walker on a walkway at s, walking forward (towards its last point) or not; its id."""
+    def place(self, edge: int, s: float, forward: bool, pace_ms: float, *, heedless: bool = False) -> int:
+        """Add one walker on a walkway at s, walking forward (towards its last point) or not; its id. A
+        heedless one neither waits for a gap nor holds for a vehicle that could not stop."""
         if not 0 <= edge < self.net.n_edges:
             raise ValueError(f"no walkway {edge}: the map has {self.net.n_edges}")
         self.ids = np.append(self.ids, int(self.ids.max()) + 1 if self.n else WALKER_ID_BASE)
@@ -198,6 +231,7 @@ class Walkers:
         self.target = np.append(self.target, -1)
         self.waited_s = np.append(self.waited_s, 0.0)
         self.extent = np.concatenate([self.extent, [[WALKER_HALF_M, WALKER_HALF_M]]])
+        self.heedless = np.append(self.heedless, heedless)
         self._hits = None
         self._update_poses()
         return int(self.ids[-1])
@@ -293,7 +327,11 @@ class Walkers:
         net = self.net
         node = self._node_ahead(w)
         self.s[w] = net.length[self.edge[w]] if self.forward[w] else 0.0
-        options = [e for e in net.node_edges[node] if e != self.edge[w]] or [int(self.edge[w])]
+        options = [e for e in net.node_edges[node] if e != self.edge[w]]
+        if not options and net.crossing[self.edge[w]]:  # the far end of a crossing of its own
+            self.pace[w] = 0.0
+            return
+        options = options or [int(self.edge[w])]
         crossings = [e for e in options if net.crossing[e]]
         sidewalks = [e for e in options if not net.crossing[e]]
         if crossings and (not sidewalks or rng.random() < CROSS_PROBABILITY):
@@ -330,7 +368,7 @@ class Walkers:
                     blocked = bool(self._ego_threats(ego, ends[:1], ends[1:])[0])
                 clear[crossing] = not blocked
             node = self._node_ahead(w)
-            if clear[crossing]:
+            if clear[crossing] or self.heedless[w]:
                 self._enter(w, crossing, node)
                 continue
             self.waited_s[w] += dt
@@ -356,13 +394,14 @@ class Walkers:
         k = rows.size
         in_lane = np.bincount(owner[np.abs(ahead) < IN_LANE_M], minlength=k) > 0
         hold = np.zeros(k, dtype=bool)
-        check = (ahead > 0.0) & (ahead <= NEXT_LANE_M) & ~in_lane[owner]
+        looking = ~in_lane & ~self.heedless[rows]
+        check = (ahead > 0.0) & (ahead <= NEXT_LANE_M) & looking[owner]
         if check.any():
             hold[owner[check][self._hit_threats(fleet, hit[check], standing=False)]] = True
         direction = np.where(self.forward[rows], 1.0, -1.0)[:, None] * self.net.unit[self.edge[rows]]
         here = self.xy[rows]
         if ego is not None and ego.speed_ms > MOVING_MS:
-            hold |= ~in_lane & self._ego_threats(ego, here, here + NEXT_LANE_M * direction)
+            hold |= looking & self._ego_threats(ego, here, here + NEXT_LANE_M * direction)
         nxt = here + step[:, None] * direction
         grown = WALKER_HALF_M + CONTACT_CLEARANCE_M
         reach = fleet.radius() + grown * math.sqrt(2.0)

@@ -142,10 +142,8 @@ class SimWorld:
         if n_walkers < 0:
             raise ValueError(f"n_walkers must be >= 0, got {n_walkers}")
         self.n_walkers = int(n_walkers)
-        if self.walkers is None and self.n_walkers:
-            self.walkers = Walkers(WalkNetwork(self.graph, self.table))
-        if self.walkers is not None:
-            self.walkers.populate(self.n_walkers, self.walker_rng)
+        if self.walkers is not None or self.n_walkers:
+            self._walkers().populate(self.n_walkers, self.walker_rng)
         self._walker_contacts = set()
 
     def step(self, control: VehicleControl | None) -> WorldSnapshot:
@@ -173,7 +171,7 @@ class SimWorld:
         lights = None
         if self.lights is not None:
             self.signal_states = lights = self.lights.states(self.time_s)
-        walkers = self.walkers if self.n_walkers else None
+        walkers = self.walkers if self.walkers is not None and self.walkers.n else None
         walker_gap = None if walkers is None else walkers.vehicle_gaps(self.traffic.fleet)
         events = self.traffic.step(self.dt, self.time_s, self.rng, obstacle, lights, walker_gap)
         stats = self._stats
@@ -239,14 +237,24 @@ class SimWorld:
 
     def add_walker(self, walkway: int, s: float = 0.0, *, forward: bool = True, speed_ms: float = 1.3) -> int:
         """Place one more walker on a walkway (an index into the graph's walk_* arrays) at s metres along
-        it, walking towards its last point (forward) or its first; returns its id. For scenarios and tests."""
-        if self.walkers is None:
-            self.walkers = Walkers(WalkNetwork(self.graph, self.table))
-        walker_id = self.walkers.place(walkway, s, forward, speed_ms)
-        self.n_walkers = self.walkers.n
-        return walker_id
+        it, walking towards its last point (forward) or its first; returns its id. Like add_vehicle, it
+        is not counted in n_walkers (reset respawns those only). For scenarios and tests."""
+        return self._walkers().place(walkway, s, forward, speed_ms)
+
+    def add_crossing_walker(self, points: np.ndarray, *, speed_ms: float = 1.3, heedless: bool = True) -> int:
+        """Put a walker at the start of a crossing of its own along the polyline `points` (K,2) m, laid
+        anywhere (out from behind a parked car, say): it walks to the end and stands there. A `heedless`
+        one steps out whatever comes (background vehicles still stop for it). Returns its id."""
+        walkers = self._walkers()
+        return walkers.place(walkers.net.add_crossing(points), 0.0, True, speed_ms, heedless=heedless)
 
     # ----------------------------------------------------------------------------------- internals
+
+    def _walkers(self) -> Walkers:
+        """The walkers, built on first use (the walkway network costs a little to prepare)."""
+        if self.walkers is None:
+            self.walkers = Walkers(WalkNetwork(self.graph, self.table))
+        return self.walkers
 
     def _step_walkers(self, walkers: Walkers, ego: Obstacle | None) -> list[CollisionEvent]:
         """Move the walkers after the vehicles; count background vehicles newly touching one (walker_hits)
@@ -307,7 +315,7 @@ class SimWorld:
             has_ego=self.ego is not None,
         )
         walkers = self.walkers
-        if walkers is not None and self.n_walkers:
+        if walkers is not None and walkers.n:
             snapshot.walker_ids = walkers.ids.copy()
             snapshot.walker_xy = walkers.xy.copy()
             snapshot.walker_yaw_rad = wrap_angle(walkers.yaw)

@@ -109,3 +109,59 @@ def test_drive_shows_a_trained_checkpoint_driving(run_dir, tmp_path, capsys):
 def test_drive_refuses_a_checkpoint_and_a_policy_together(run_dir, capsys):
     assert main(["drive", str(run_dir), "--policy", "random"]) == 2
     assert "not both" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def lights_run(tmp_path_factory) -> Path:
+    """A tiny run trained with env.traffic_lights=observe (one BEV channel more) on grid_small."""
+    run = tmp_path_factory.mktemp("runs") / "chen-lights"
+    argv = ["train", "--config", "chen_sac", "--steps", "200", "--run-dir", str(run), "--no-progress"]
+    for item in [*TINY_SAC, "env.traffic_lights=observe", "env.pedestrians=3"]:
+        argv += ["--set", item]
+    assert main(argv) == 0
+    return run
+
+
+def test_a_run_trained_with_lights_and_walkers_is_evaluated_and_driven_with_them(
+    lights_run, tmp_path, capsys
+):
+    """Training, eval and drive all build the run's env: the checkpoint fits it without any flag."""
+    assert (
+        main(
+            [
+                "eval",
+                str(lights_run),
+                "--only-routes",
+                "2",
+                "--traffic",
+                "empty",
+                "--max-steps",
+                "60",
+                "--no-progress",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    document = json.loads((lights_run / "eval" / "eval.json").read_text())
+    assert document["settings"]["traffic_lights"] == "observe" and document["settings"]["pedestrians"] == 3
+    assert "red_light" not in document["driving_score"]["not_measured"]
+    capsys.readouterr()
+    assert (
+        main(["drive", str(lights_run), "--start", "2", "--goal", "5", "--traffic", "empty", "--json"]) == 0
+    )
+    assert json.loads(capsys.readouterr().out)["summary"]["policy"]["which"] == "last"
+    assert (
+        main(["eval", str(lights_run), "--traffic-lights", "off", "--out", str(tmp_path), "--no-progress"])
+        == 2
+    )
+    assert "observation" in capsys.readouterr().err
+
+
+def test_a_checkpoint_without_lights_drives_a_scenario_whose_lights_cycle(run_dir, tmp_path, capsys):
+    """red_light_runner's world runs its lights; the ego keeps the observation it was trained with."""
+    out = tmp_path / "scenario"
+    argv = ["eval", str(run_dir), "--scenarios", "red_light_runner", "--max-steps", "90", "--out", str(out)]
+    assert main([*argv, "--no-progress", "--json"]) == 0
+    document = json.loads((out / "eval.json").read_text())
+    assert document["settings"]["traffic_lights"] == "off" and document["scenarios"]

@@ -162,6 +162,8 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
         seeds=tuple(job["test_seeds"]),
         world=config.env.world,
         carla=config.carla if config.env.world == "carla" else None,
+        traffic_lights=config.env.traffic_lights,
+        pedestrians=config.env.pedestrians,
     )
     settings.check()
     tasks = plan_tasks(settings, map_routes(settings))

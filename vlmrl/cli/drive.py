@@ -8,6 +8,7 @@ import argparse
 import json
 import sys
 
+from vlmrl.config import MAX_PEDESTRIANS, TRAFFIC_LIGHT_MODES
 from vlmrl.core.errors import UserError
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
 from vlmrl.scenarios import SCENARIO_NAMES, check_scenario_name
@@ -46,6 +47,17 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--traffic",
         default=None,
         help=f"one of {', '.join(TRAFFIC)} (default regular; a scenario's own, empty, with --scenario)",
+    )
+    parser.add_argument(
+        "--traffic-lights",
+        metavar="MODE",
+        help="env.traffic_lights: off, observe or obey (default: the run's; a scenario's own; else off)",
+    )
+    parser.add_argument(
+        "--pedestrians",
+        type=int,
+        metavar="N",
+        help="walkers on the sidewalks (default: the run's; a scenario's own; else 0)",
     )
     parser.add_argument(
         "--scenario",
@@ -95,6 +107,11 @@ def check_args(args: argparse.Namespace) -> None:
         )
     if args.map is not None:
         resolve_map(args.map)
+    if args.traffic_lights is not None and args.traffic_lights not in TRAFFIC_LIGHT_MODES:
+        modes = ", ".join(TRAFFIC_LIGHT_MODES)
+        raise UserError(f"unknown --traffic-lights {args.traffic_lights!r}: use one of {modes}")
+    if args.pedestrians is not None and not 0 <= args.pedestrians <= MAX_PEDESTRIANS:
+        raise UserError(f"--pedestrians must be in 0..{MAX_PEDESTRIANS}, got {args.pedestrians}")
     if args.scenario is not None:
         check_scenario_name(args.scenario)
         given = [
@@ -141,15 +158,32 @@ def run(args: argparse.Namespace) -> int:
     from vlmrl.render.panel import video_panel
     from vlmrl.worlds import make_env
 
+    lights, walkers = args.traffic_lights, args.pedestrians
+    if checkpoint is not None:  # the observation the policy was trained with, unless asked otherwise
+        lights = lights if lights is not None else checkpoint.config.env.traffic_lights
+        walkers = walkers if walkers is not None else checkpoint.config.env.pedestrians
     env: DrivingEnv
     if args.scenario is not None:
         from vlmrl.scenarios.registry import make_scenario_env
 
-        env = make_scenario_env(args.scenario, args.map, traffic=args.traffic, seed=args.seed)
+        env = make_scenario_env(
+            args.scenario,
+            args.map,
+            traffic=args.traffic,
+            seed=args.seed,
+            traffic_lights=lights,
+            pedestrians=walkers,
+        )
     else:
         map_name = args.map if checkpoint is None else args.map or checkpoint.config.env.map
         env = make_env(
-            map_name, args.traffic or "regular", eval_mode=True, seed=args.seed, routes=args.routes
+            map_name,
+            args.traffic or "regular",
+            eval_mode=True,
+            seed=args.seed,
+            routes=args.routes,
+            traffic_lights=lights or "off",
+            pedestrians=walkers or 0,
         )
     if args.start is not None:
         env.check_spawn_index(args.start, "start")

@@ -79,6 +79,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="NAME",
         help=f"drive scenario presets instead of the routes: {', '.join(SCENARIO_NAMES)} or {ALL}",
     )
+    parser.add_argument(
+        "--traffic-lights",
+        metavar="MODE",
+        help="env.traffic_lights: off, observe or obey (default: the run's, else off; a checkpoint needs "
+        "its own observation: off and observe/obey differ by the stop-line channel)",
+    )
+    parser.add_argument(
+        "--pedestrians", type=int, metavar="N", help="walkers on the sidewalks (default: the run's, else 0)"
+    )
     parser.add_argument("--episodes-per-route", type=int, default=1, metavar="N", help="per seed (default 1)")
     parser.add_argument("--seeds", nargs="+", type=int, default=[0], metavar="S", help="seeds (default 0)")
     parser.add_argument("--jobs", type=int, default=1, metavar="J", help="worker processes (default 1)")
@@ -144,10 +153,12 @@ def run(args: argparse.Namespace) -> int:
                 f"{args.target} was trained on CARLA: scenarios run on the embedded simulator only"
             )
         carla = checkpoint.config.carla if world == "carla" else None  # the run's host and first server
+        lights, walkers = checkpoint.config.env.traffic_lights, checkpoint.config.env.pedestrians
     else:
         policy = PolicySpec(args.policy)
         maps = tuple(args.maps or [DEFAULT_MAP])
         world, carla = "sim", None
+        lights, walkers = "off", 0
     if scenarios is not None:
         from vlmrl.eval.scenarios import preset_maps_and_traffic
 
@@ -164,6 +175,8 @@ def run(args: argparse.Namespace) -> int:
         max_steps=args.max_steps,
         world=world,
         carla=carla,
+        traffic_lights=args.traffic_lights if args.traffic_lights is not None else lights,
+        pedestrians=args.pedestrians if args.pedestrians is not None else walkers,
     )
     settings.check()
     check_jobs(args.jobs, world)

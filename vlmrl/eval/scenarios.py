@@ -39,7 +39,8 @@ def scenario_record(record: RouteEpisode, outcome: dict[str, Any]) -> ScenarioEp
 
 
 def scenario_env(task: EpisodeTask):
-    """The ScenarioEnv of a scenario task (lights and walkers: the preset's, or the task's if it asks more)."""
+    """The ScenarioEnv of a scenario task: the task's observation of lights and its walkers (the policy's
+    settings; the preset's world runs its lights either way)."""
     from vlmrl.scenarios.registry import make_scenario_env
 
     assert task.scenario is not None  # only scenario tasks come here
@@ -48,8 +49,8 @@ def scenario_env(task: EpisodeTask):
         task.map,
         traffic=task.traffic,
         seed=0,  # every episode's reset reseeds the world, as in eval_env
-        traffic_lights=None if task.traffic_lights == "off" else task.traffic_lights,
-        pedestrians=task.pedestrians or None,
+        traffic_lights=task.traffic_lights,
+        pedestrians=task.pedestrians,
         success_radius_m=SUCCESS_RADIUS_M,
     )
 

@@ -43,6 +43,8 @@ def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int 
         map=config.env.map,
         traffic=config.env.traffic,
         world=config.env.world,
+        traffic_lights=config.env.traffic_lights,
+        pedestrians=config.env.pedestrians,
         seed=seed,
         world_kwargs=world_kwargs,
         disable_env_checker=True,

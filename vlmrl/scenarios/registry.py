@@ -33,11 +33,14 @@ def make_scenario_env(
     **env_kwargs: Any,
 ) -> ScenarioEnv:
     """A ScenarioEnv for preset `name` on `map` (default: the preset's town); background traffic, lights
-    mode and walkers are the preset's unless given; UserError when the map cannot host it."""
+    mode and walkers are the preset's unless given; UserError when the map cannot host it. The world's
+    lights cycle when the preset needs them even if the ego observes none (a checkpoint trained with
+    env.traffic_lights off keeps its observation)."""
     scenario = get_scenario(name)
     graph = load_map(map or scenario.default_map)
     lights = scenario.traffic_lights if traffic_lights is None else traffic_lights
-    world = SimWorld(graph, seed=seed if seed is not None else 0, traffic_lights=lights != "off")
+    cycling = lights != "off" or scenario.traffic_lights != "off"
+    world = SimWorld(graph, seed=seed if seed is not None else 0, traffic_lights=cycling)
     return ScenarioEnv(
         world,
         scenario,

@@ -12,6 +12,7 @@ import pytest
 from tests.conftest import shared_map_path, straight_road_xodr
 from vlmrl.core.errors import UserError
 from vlmrl.envs.autopilot import Autopilot
+from vlmrl.maps.codes import RoadOption
 from vlmrl.scenarios import SCENARIO_NAMES, scenario_names
 from vlmrl.scenarios.registry import SCENARIOS, make_scenario_env
 
@@ -165,5 +166,21 @@ def test_red_light_runner_enters_on_red_while_the_ego_has_green_and_is_reproduci
         second, again = drive(env, seed=4, spot=2)
         assert again["scenario"] == outcome
         assert all(np.array_equal(a, b) for a, b in zip(first, second, strict=True))
+    finally:
+        env.close()
+
+
+def test_red_light_runner_on_town02_turns_across_the_ego_at_its_t_junctions():
+    env = make_scenario_env("red_light_runner", str(shared_map_path("Town02")), seed=0)
+    try:
+        assert len(env.spots) == 8  # every straight lit connector of its 8 T-junctions' through roads
+        straight = {int(lane) for lane in np.flatnonzero(env.graph.lane_option == RoadOption.STRAIGHT)}
+        assert all(spot.actor_lanes[0] not in straight for spot in env.spots)  # side-road runners turn
+        for spot in (0, 5):
+            _, info = drive(env, seed=spot, spot=spot)
+            assert info["scenario"]["event"], info["scenario"]  # lights on the way timed: no long wait
+            assert info["termination"] == "route_end" and not bool(info["state"].collided), info
+            _, info = drive(env, seed=spot, spot=spot, policy="blind")
+            assert info["scenario"]["event"] and info["termination"] == "collision", info
     finally:
         env.close()

@@ -2,13 +2,15 @@
 ScenarioRunner's OppositeVehicleRunningRedLight, on a crossing approach).
 
 As ScenarioRunner sets the ego's light green, the script shifts the junction's light cycle at the start
-so that the ego's group turns green about 6 s before the ego would reach its line at 23 km/h. The runner
+so that the ego's group turns green about 4 s before the ego would reach its line at 23 km/h (and so
+for every other junction with lights on its route). The runner
 is put on its red approach's connector, at the stop line, at the speed limit, when it would reach the
 ego's path LEAD_S before the ego: it ignores the line (it is past it) and holds no junction grant, so it
 does not stop for the ego either. Spots: every straight connector with a light, crossed by a connector
 (straight or turning) whose light is in another group of the junction, the ego starting 60-150 m before
-its line: grid_small, grid_large and multilane host it; CARLA's Town01 and Town02 do not (their
-T-junctions' lights give no such pair a route 60-150 m long: not investigated further).
+its line (a straight runner where there is one, else a turning one: at CARLA's T-junctions the side
+road's connectors all turn, and its left turn crosses the near straight lane). grid_small, grid_large,
+multilane, Town01 and Town02 host it.
 """
 
 from __future__ import annotations
@@ -22,12 +24,11 @@ from vlmrl.core.world import SignalState
 from vlmrl.maps.codes import RoadOption
 from vlmrl.scenarios.base import Scenario, Spot
 from vlmrl.scenarios.places import route_distance_to, route_through
-from vlmrl.sim.signals import STAGE_S
 
 BEFORE_M = (60.0, 150.0)  # the ego's start, m before its stop line
 AFTER_M = (30.0, 100.0)  # its goal, m beyond the junction
 NOMINAL_SPEED_MS = 6.5  # the ego's expected mean speed to its line (the autopilot's cruise, less the start)
-GREEN_BEFORE_S = 6.0  # the ego's light turns green this long before its expected arrival
+GREEN_BEFORE_S = 4.0  # the ego's light turns green this long before its expected arrival
 RUNNER_SPEED_MS = 25.0 / 3.6  # the runner's speed at its stop line
 RUNNER_ON_LINE_M = 0.5  # it is placed this far past its line
 LEAD_S = 1.5  # it should reach the ego's path this long before the ego
@@ -54,14 +55,18 @@ class RedLightRunner(Scenario):
         spots = []
         for ego_lane in np.flatnonzero(straight & (light >= 0)).tolist():
             group = graph.signal_group[light[ego_lane]]
-            runners = [
-                c
-                for c in sorted(crossing.get(ego_lane, []))
-                if straight[c]
-                and light[c] >= 0
-                and graph.signal_group[light[c]] != group
-                and set(graph.predecessors[c]).isdisjoint(graph.predecessors[ego_lane])
-            ]
+            # Paths that cross the ego's (neither leave from nor lead into its lanes), straight ones first.
+            runners = sorted(
+                (
+                    c
+                    for c in crossing.get(ego_lane, [])
+                    if light[c] >= 0
+                    and graph.signal_group[light[c]] != group
+                    and set(graph.predecessors[c]).isdisjoint(graph.predecessors[ego_lane])
+                    and set(graph.successors[c]).isdisjoint(graph.successors[ego_lane])
+                ),
+                key=lambda c: (not straight[c], c),
+            )
             if not runners or not graph.successors[ego_lane]:
                 continue
             route = route_through(graph, (ego_lane, graph.successors[ego_lane][0]), BEFORE_M, AFTER_M)
@@ -102,20 +107,24 @@ class RedLightRunnerScript:
         self.runner_eta_s = float(graph.point_s[graph.lane_start[spot.actor_lanes[0]] + on_runner]) / (
             RUNNER_SPEED_MS
         )
-        snap = env.snapshot
-        arrival_s = float(snap.time_s) + spot.event_m / NOMINAL_SPEED_MS
-        self._time_lights(env.sim, arrival_s - GREEN_BEFORE_S)
+        self._time_lights(env)
         self.actor_id: int | None = None
         self.released_at_s: float | None = None
         self.runner_state: int | None = None  # the runner's light when it entered the junction
         self.ego_state: int | None = None  # the ego's light then
 
-    def _time_lights(self, world: Any, green_at_s: float) -> None:
-        """Shift the junction's cycle so that the ego's group turns green at sim time green_at_s."""
-        cycle = world.lights
-        junction = int(cycle.junction[self.ego_light])
-        turn_s = float(cycle.turn[self.ego_light]) * STAGE_S
-        cycle.offset_s[junction] = (turn_s - green_at_s) % cycle.cycle_s[junction]
+    @staticmethod
+    def _time_lights(env: Any) -> None:
+        """Shift the cycle of each junction with lights on the ego's route so that the light of its
+        connector turns green GREEN_BEFORE_S before the ego's expected arrival (a light on the way would
+        otherwise hold it for up to a whole cycle)."""
+        graph, plan = env.graph, env.route
+        light = dict(zip(graph.signal_lanes[:, 1].tolist(), graph.signal_lanes[:, 0].tolist(), strict=True))
+        now_s = float(env.snapshot.time_s)
+        for lane in dict.fromkeys(plan.lanes.tolist()):
+            if lane in light:
+                arrival_s = now_s + route_distance_to(plan, lane) / NOMINAL_SPEED_MS
+                env.sim.set_light_green_at(light[lane], arrival_s - GREEN_BEFORE_S)
 
     def update(self, env: Any) -> None:
         """Release the runner once the ego, on green, is about LEAD_S behind it at the crossing point."""

@@ -20,7 +20,7 @@ from vlmrl.core.world import EGO_ID, CollisionEvent, EgoParams, SignalState, Veh
 from vlmrl.sim.dynamics import EgoState, step_bicycle
 from vlmrl.sim.idm import IdmParams
 from vlmrl.sim.lanes import ConnectorIndex, DrivableMask, LaneLocator, LaneTable
-from vlmrl.sim.signals import SignalCycle
+from vlmrl.sim.signals import STAGE_S, SignalCycle
 from vlmrl.sim.traffic import Obstacle, Traffic, TrafficParams
 from vlmrl.sim.traffic.stoplines import StopLines
 from vlmrl.sim.walkers import Walkers, WalkNetwork
@@ -247,6 +247,18 @@ class SimWorld:
         one steps out whatever comes (background vehicles still stop for it). Returns its id."""
         walkers = self._walkers()
         return walkers.place(walkers.net.add_crossing(points), 0.0, True, speed_ms, heedless=heedless)
+
+    def set_light_green_at(self, signal: int, time_s: float) -> None:
+        """Shift the cycle of the junction of light `signal` (an index into graph.signals) so that its
+        group turns green at sim time time_s, the other groups keeping their turns (for scenarios that
+        time a light, as ScenarioRunner sets the ego's green). Needs traffic_lights=True."""
+        lights = self.lights
+        if lights is None:
+            raise ValueError("this world's lights do not cycle: build it with traffic_lights=True")
+        junction = int(lights.junction[signal])
+        turn_s = float(lights.turn[signal]) * STAGE_S
+        lights.offset_s[junction] = (turn_s - time_s) % lights.cycle_s[junction]
+        self.signal_states = lights.states(self.time_s)
 
     # ----------------------------------------------------------------------------------- internals
 

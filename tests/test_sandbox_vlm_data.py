@@ -9,6 +9,7 @@ from vlmrl.sandbox.captions import (
     COLLISIONS,
     GROUPS,
     IMMINENT,
+    PEDESTRIANS,
     Place,
     Situation,
     caption_bank,
@@ -181,3 +182,128 @@ def test_trails_show_speed_behind_moving_vehicles_in_scenes_and_env_frames(sampl
     speed = float(env.snapshot.ego_speed_ms)
     assert speed > 3.0
     assert trail_length_m(env.vlm_frame(), EGO_TRAIL) == pytest.approx(speed * TRAIL_SECONDS, abs=0.4)
+
+
+def _walker_pixels(scene, frame) -> list[bool]:
+    """Per walker: whether the frame shows the pedestrian colour at the walker's centre."""
+    from vlmrl.render.frame import FRAME_SPEC, PEDESTRIAN
+    from vlmrl.render.geometry import apply_affine, world_to_view
+
+    view = world_to_view(FRAME_SPEC, scene.ego_xy, scene.ego_yaw_rad)
+    shown = []
+    for col, row in apply_affine(view, scene.walker_xy):
+        c, r = int(np.floor(col)), int(np.floor(row))
+        inside = 0 <= c < FRAME_SPEC.size_px and 0 <= r < FRAME_SPEC.size_px
+        shown.append(inside and bool((frame[r - 1 : r + 2, c - 1 : c + 2] == PEDESTRIAN).all(-1).any()))
+    return shown
+
+
+def _bumper_gap_m(scene) -> float:
+    """How far the first walker's centre lies ahead of the ego's front bumper, less its half size."""
+    forward = np.array([np.cos(scene.ego_yaw_rad), np.sin(scene.ego_yaw_rad)])
+    ahead = float((scene.walker_xy[0] - scene.ego_xy) @ forward)
+    return ahead - scene.ego_extent[0] - scene.walker_extent[0, 0]
+
+
+@pytest.mark.parametrize("town", ["grid_small", "grid_large"])
+def test_pedestrian_scenes_draw_walkers_where_the_label_puts_them(town):
+    from vlmrl.maps import load_map
+    from vlmrl.render.frame import PEDESTRIAN
+    from vlmrl.sandbox.scenes import CROSSING_GAP_M, SceneSampler
+
+    graph = load_map(town)
+    sampler, rng = SceneSampler(graph), np.random.default_rng(4)
+    for place in (Place.ROAD, Place.JUNCTION):
+        for _ in range(6):
+            scenes = {s: sampler.sample(s, place, rng) for s in PEDESTRIANS}
+            for situation, scene in scenes.items():
+                assert all(_walker_pixels(scene, sampler.render(scene))), situation.name
+                n = len(scene.walker_xy)
+                touching = boxes_overlap(
+                    np.repeat(scene.ego_xy[None], n, 0),
+                    np.full(n, scene.ego_yaw_rad),
+                    np.repeat(scene.ego_extent[None], n, 0),
+                    scene.walker_xy,
+                    scene.walker_yaw_rad,
+                    scene.walker_extent,
+                )
+                assert touching[0] == (situation == Situation.PEDESTRIAN_HIT) and not touching[1:].any()
+            hit = scenes[Situation.PEDESTRIAN_HIT]  # in front of the ego's centre, at speed
+            assert _bumper_gap_m(hit) < 0 < _bumper_gap_m(hit) + 2 * hit.ego_extent[0]
+            assert hit.ego_speed_ms >= 2.0
+            imminent = scenes[Situation.PEDESTRIAN_IMMINENT]  # reached within a second
+            assert imminent.ego_speed_ms >= 3.0
+            assert 0.0 < _bumper_gap_m(imminent) <= max(imminent.ego_speed_ms * 1.0, 0.3)
+            crossing = scenes[Situation.PEDESTRIAN_CROSSING]  # the ego can stop before it
+            gap = _bumper_gap_m(crossing)
+            assert CROSSING_GAP_M[0] <= gap and crossing.ego_speed_ms <= max(gap / SAFE_TTC_S, 2.0)
+            sidewalk = scenes[Situation.PEDESTRIAN_SIDEWALK]  # on the walkways, off every lane
+            on_walkway = np.linalg.norm(graph.walk_points[None] - sidewalk.walker_xy[:, None], axis=2)
+            assert on_walkway.min(axis=1).max() < 1e-9
+            near = graph.nearest(sidewalk.walker_xy)
+            assert (near.distance_m > graph.point_width[near.point] / 2).all()
+    plain = sampler.render(sampler.sample(Situation.FOLLOWING, Place.ROAD, rng))
+    assert not (plain == PEDESTRIAN).all(-1).any()  # no walkers unless asked for
+
+
+def test_background_walkers_stay_on_the_sidewalks_of_other_situations(sampler):
+    from vlmrl.sandbox.scenes import SceneSampler
+
+    rng = np.random.default_rng(2)
+    busy = SceneSampler(sampler.graph, background_walkers=1.0)
+    scenes = [busy.sample(s, Place.ROAD, rng) for s in (Situation.FOLLOWING, Situation.COLLISION_REAR) * 4]
+    assert all(s.walker_xy is not None and len(s.walker_xy) for s in scenes)
+    for scene in scenes:
+        near = sampler.graph.nearest(scene.walker_xy)
+        assert (near.distance_m > sampler.graph.point_width[near.point] / 2).all()
+        assert all(_walker_pixels(scene, busy.render(scene)))
+    assert all(sampler.sample(Situation.FOLLOWING, Place.ROAD, rng).walker_xy is None for _ in range(8))
+
+
+def test_pedestrian_captions_follow_ground_truth():
+    bank = caption_bank()
+    fits = compatibility(bank)
+    texts = [normalise(c.text) for c in bank]
+
+    def fitting(situation: Situation) -> set[str]:
+        return {texts[k] for k in np.flatnonzero(fits[:, situation, Place.ROAD])}
+
+    hit, crossing = fitting(Situation.PEDESTRIAN_HIT), fitting(Situation.PEDESTRIAN_CROSSING)
+    sidewalk, imminent = fitting(Situation.PEDESTRIAN_SIDEWALK), fitting(Situation.PEDESTRIAN_IMMINENT)
+    assert "a car has hit a pedestrian" in hit and "a car has hit a pedestrian" not in crossing | imminent
+    assert "a pedestrian is crossing the road ahead" in crossing
+    assert "a pedestrian is crossing the road ahead" not in hit | imminent | sidewalk
+    assert "a person is walking on the sidewalk" in sidewalk - hit - imminent - crossing
+    assert "the ego car is about to hit a pedestrian" in imminent - hit - crossing
+    assert "nothing has crashed" in crossing & sidewalk and "nothing has crashed" not in hit | imminent
+    vehicle_crash = fitting(Situation.COLLISION_REAR) | fitting(Situation.CLEAR)
+    assert not hit & vehicle_crash and not vehicle_crash & {t for t in texts if "pedestrian" in t}
+    assert "two cars have crashed into each other" not in hit
+
+
+def test_pedestrian_aucs_rank_a_hit_walker_above_a_crossing_one():
+    from vlmrl.maps import load_map
+    from vlmrl.sandbox.evaluate import pedestrian_aucs, pedestrian_frames
+
+    frames, situations = pedestrian_frames(load_map("grid_small"), 30, seed=3, progress=False)
+    again, _ = pedestrian_frames(load_map("grid_small"), 30, seed=3, progress=False)
+    assert frames.shape == (12, 224, 224, 3) and np.array_equal(frames, again)
+    assert sorted(np.bincount(situations, minlength=len(Situation))[list(PEDESTRIANS)]) == [3, 3, 3, 3]
+    positive, negative = np.array([1.0, 0.0]), np.array([0.0, 1.0])  # danger score = y - x
+
+    def unit(angles_deg):
+        return np.stack([np.cos(np.deg2rad(angles_deg)), np.sin(np.deg2rad(angles_deg))], axis=1)
+
+    sets = {
+        "pedestrian_hit": unit([80, 70, 30]),  # scores 0.81, 0.60, -0.37
+        "pedestrian_imminent": unit([60, 50]),
+        "pedestrian_crossing": unit([40, 10]),  # -0.12, -0.81
+        "pedestrian_sidewalk": unit([20]),
+        "clear": unit([0, 5]),
+    }
+    aucs = pedestrian_aucs(sets, positive, negative)
+    assert aucs["auc_hit_vs_crossing"] == pytest.approx(5 / 6, abs=1e-4)  # 30 deg lies below 40 deg
+    assert (
+        aucs["auc_hit_vs_clear"] == aucs["auc_imminent_vs_crossing"] == aucs["auc_imminent_vs_clear"] == 1.0
+    )
+    assert aucs["auc_hit_vs_sidewalk"] == pytest.approx(1.0)

@@ -132,6 +132,18 @@ def test_eval_command_prints_an_auc_per_goal_pair(capsys):
     assert [p["name"] for p in result["pairs"]] == ["paper", "paraphrase-1", "paraphrase-2", "paraphrase-3"]
     assert result["frames"] == {"clear": 12, "collision": 6, "imminent": 6, "safe_traffic": 6}
     assert all(0.0 <= p[k] <= 1.0 for p in result["pairs"] for k in ("auc", "auc_vs_safe_traffic"))
+    walkers = ("pedestrian_hit", "pedestrian_imminent", "pedestrian_crossing", "pedestrian_sidewalk")
+    assert result["pedestrian_frames"] == dict.fromkeys(walkers, 3)
+    pedestrian_keys = {
+        "auc_hit_vs_crossing",
+        "auc_hit_vs_clear",
+        "auc_hit_vs_sidewalk",
+        "auc_imminent_vs_crossing",
+        "auc_imminent_vs_clear",
+    }
+    for pair in result["pairs"]:
+        assert set(pair["pedestrians"]) == pedestrian_keys
+        assert all(0.0 <= auc <= 1.0 for auc in pair["pedestrians"].values())
 
 
 def test_eval_rollouts_score_real_crashes_and_close_autopilot_traffic(capsys):

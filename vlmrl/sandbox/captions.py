@@ -35,6 +35,10 @@ class Situation(enum.IntEnum):
     PASSING = (
         11  # a vehicle close by in another lane (oncoming, alongside, crossing ahead), no collision course
     )
+    PEDESTRIAN_CROSSING = 12  # a walker crossing the road ahead, far enough for the ego to stop
+    PEDESTRIAN_SIDEWALK = 13  # walkers on the sidewalks in view, none on the road
+    PEDESTRIAN_IMMINENT = 14  # a walker on the ego's path, reached within a second
+    PEDESTRIAN_HIT = 15  # a walker's box overlapping the ego's front
 
 
 class Place(enum.IntEnum):
@@ -47,6 +51,9 @@ class Place(enum.IntEnum):
 COLLISIONS = (Situation.COLLISION_REAR, Situation.COLLISION_SIDE, Situation.COLLISION_HEAD_ON)
 IMMINENT = (Situation.IMMINENT_REAR, Situation.IMMINENT_SIDE, Situation.IMMINENT_HEAD_ON)
 DANGER = COLLISIONS + IMMINENT
+PEDESTRIAN_SAFE = (Situation.PEDESTRIAN_CROSSING, Situation.PEDESTRIAN_SIDEWALK)
+PEDESTRIAN_DANGER = (Situation.PEDESTRIAN_IMMINENT, Situation.PEDESTRIAN_HIT)
+PEDESTRIANS = PEDESTRIAN_SAFE + PEDESTRIAN_DANGER
 NO_CRASH = (
     Situation.CLEAR,
     Situation.TRAFFIC,
@@ -54,8 +61,9 @@ NO_CRASH = (
     Situation.QUEUED,
     Situation.OFF_ROAD,
     Situation.PASSING,
+    *PEDESTRIAN_SAFE,
 )
-SAFE_DRIVING = (Situation.CLEAR, Situation.TRAFFIC, Situation.FOLLOWING, Situation.PASSING)
+SAFE_DRIVING = (Situation.CLEAR, Situation.TRAFFIC, Situation.FOLLOWING, Situation.PASSING, *PEDESTRIAN_SAFE)
 
 
 @dataclass(frozen=True)
@@ -251,6 +259,61 @@ GROUPS: tuple[CaptionGroup, ...] = (
             "{The ego car|Our car|The red car} is {on the grass|off the road|outside the lane}",
             "{Driving|Veering} off the {road|street} {onto the grass|into the verge|beside the lane}",
             "{A lane departure|A road departure|A car off the road}{| onto the grass}",
+        ),
+    ),
+    CaptionGroup(
+        PEDESTRIAN_SAFE,
+        (
+            "{A pedestrian|A person|Someone on foot} is {nearby|in view} but {safe|out of harm's way|well away from the car}",
+            "{The ego car|Our car|The red car} {leaves|gives} {the pedestrian|people on foot|the person} {plenty of|enough} room",
+            "{Cars|Vehicles} and {pedestrians|people on foot} {share the street|keep apart} safely",
+        ),
+    ),
+    CaptionGroup(
+        (Situation.PEDESTRIAN_CROSSING,),
+        (
+            "A {pedestrian|person} is crossing the {road|street} ahead",
+            "{The ego car|Our car|The red car} {waits|stops|slows down} for a {pedestrian|person} {crossing the road|on the crosswalk|walking across}",
+            "A {pedestrian|person} {walks|crosses} {across the road|over the crosswalk|over the street} {at a safe distance|well ahead of the car|in front of the waiting car}",
+            "{A person|Someone|A pedestrian} {crosses|is crossing} the {street|road} {safely|while the car waits|with room to spare}",
+            "{Yielding|Giving way|Stopping} to a {pedestrian|person} on the {crosswalk|crossing|road ahead}",
+        ),
+    ),
+    CaptionGroup(
+        (Situation.PEDESTRIAN_SIDEWALK,),
+        (
+            "A {person|pedestrian} is walking on the {sidewalk|pavement}",
+            "{Pedestrians|People|Walkers} {walk|stroll} {along the sidewalk|beside the road|on the pavement}",
+            "A {pedestrian|person} {beside|next to|along} the {road|street}, off the {lane|roadway}",
+            "{People|Pedestrians} on the {sidewalk|pavement} {keep off the road|stay out of the lane|walk safely}",
+        ),
+    ),
+    CaptionGroup(
+        PEDESTRIAN_DANGER,
+        (
+            "{A dangerous|An unsafe|A hazardous} {situation|moment} with a {pedestrian|person} {on the road|in the lane|in front of the car}",
+            "{A car|The ego car|Our car|The red car} and a {pedestrian|person} are {far |}too close",
+            "{A pedestrian|A person on foot} is in {danger|great danger|the path of the car}",
+        ),
+    ),
+    CaptionGroup(
+        (Situation.PEDESTRIAN_IMMINENT,),
+        (
+            "{The ego car|Our car|The red car} is about to {hit|run over|strike} a {pedestrian|person}",
+            "A {pedestrian|person} {stands|walks|is} {right|directly} in front of {a fast|a speeding|the moving} car",
+            "{Too fast|Going too fast|Driving too fast} to stop for the {pedestrian|person} {ahead|on the road|in the lane}",
+            "A {pedestrian|person} is about to be {hit|run over|struck} by {a car|the ego car|our car|the red car}",
+            "{The ego car|Our car|The red car} {speeds|races|drives fast} toward a {pedestrian|person} {on the road|in the lane}",
+        ),
+    ),
+    CaptionGroup(
+        (Situation.PEDESTRIAN_HIT,),
+        (
+            "{A car|The ego car|Our car|The red car} has {hit|struck|run over|knocked down} a {pedestrian|person}",
+            "A {pedestrian|person} {was|has been} {hit|struck|run over} by {a car|the ego car|our car|the red car}",
+            "{An accident|A crash|A collision} {with|involving} a {pedestrian|person on foot}",
+            "{The ego car|Our car|The red car} {ran into|drove into|crashed into} a {person|pedestrian} {on the road|crossing the street|in the lane}",
+            "A {pedestrian|person} {is touching|is pinned against|lies at} the front of {the car|the ego car|the red car}",
         ),
     ),
 )

@@ -8,6 +8,11 @@ sim(frame, negative goal) - sim(frame, positive goal), the CLG score with its si
 rollouts, `auc_vs_close_traffic` are the harder checks a reward needs too: danger against traffic that
 is not dangerous; `auc_imminent_vs_close_traffic` and `auc_last_second_vs_close_traffic` ask it of the
 frames just before a real crash alone, the ones a reward must slow the car on.
+
+Pedestrian frames are rendered besides, from their own seed stream (the frames above stay as they were):
+a walker hit by the ego, one about to be hit, one crossing safely ahead and walkers on the sidewalk.
+`pedestrians` holds the same danger score's AUCs for a hit walker against one crossing safely ahead,
+against clear road and against sidewalk walkers, and for a walker about to be hit against one crossing.
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from tqdm import tqdm
 
 from vlmrl.core.encoder import Encoder
 from vlmrl.core.errors import UserError
-from vlmrl.sandbox.captions import COLLISIONS, DANGER, IMMINENT, Place, Situation
+from vlmrl.sandbox.captions import COLLISIONS, DANGER, IMMINENT, PEDESTRIANS, Place, Situation
 
 SAFE_TRAFFIC = (Situation.TRAFFIC, Situation.FOLLOWING, Situation.PASSING)
 
@@ -35,6 +40,14 @@ ROLLOUT_CAP = 300
 HARMLESS_ROLLOUT_KINDS = ("clear", "safe_traffic", "close_traffic")
 IMMINENT_STEPS = 3  # rollout frames before a crash that count as imminent (0.07-0.2 s at 15 Hz)
 LAST_SECOND_STEPS = 15  # rollout frames of the last second before a crash (imminent ones included)
+PEDESTRIAN_SHARE = 0.1  # frames of each pedestrian situation, as a share of the rendered frames
+PEDESTRIAN_STREAM = 14  # the pedestrian frames' seed stream: (seed, PEDESTRIAN_STREAM)
+PEDESTRIAN_SETS = {
+    Situation.PEDESTRIAN_HIT: "pedestrian_hit",
+    Situation.PEDESTRIAN_IMMINENT: "pedestrian_imminent",
+    Situation.PEDESTRIAN_CROSSING: "pedestrian_crossing",
+    Situation.PEDESTRIAN_SIDEWALK: "pedestrian_sidewalk",
+}
 
 
 @dataclass(frozen=True)
@@ -97,6 +110,24 @@ def evaluation_frames(
     )
     rendered = []
     for situation in tqdm(situations, desc=f"rendering {graph.name}", unit="frame", disable=not progress):
+        place = Place.JUNCTION if rng.random() < JUNCTION_SHARE else Place.ROAD
+        rendered.append(sampler.render(sampler.sample(situation, place, rng)))
+    return np.stack(rendered), np.array([int(s) for s in situations])
+
+
+def pedestrian_frames(
+    graph, n_frames: int, seed: int, progress: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """(uint8 (N, 224, 224, 3) frames, int (N,) situations): PEDESTRIAN_SHARE of `n_frames` (at least 2)
+    of each pedestrian situation, drawn from the seed's own pedestrian stream."""
+    from vlmrl.sandbox.scenes import SceneSampler
+
+    sampler = SceneSampler(graph)
+    rng = np.random.default_rng((seed, PEDESTRIAN_STREAM))
+    each = max(2, round(n_frames * PEDESTRIAN_SHARE))
+    situations = [s for s in PEDESTRIANS for _ in range(each)]
+    rendered = []
+    for situation in tqdm(situations, desc=f"pedestrians {graph.name}", unit="frame", disable=not progress):
         place = Place.JUNCTION if rng.random() < JUNCTION_SHARE else Place.ROAD
         rendered.append(sampler.render(sampler.sample(situation, place, rng)))
     return np.stack(rendered), np.array([int(s) for s in situations])
@@ -193,6 +224,11 @@ def evaluate(
         "imminent": images[np.isin(situations, [int(s) for s in IMMINENT])],
         "safe_traffic": images[np.isin(situations, [int(s) for s in SAFE_TRAFFIC])],
     }
+    walker_frames, walker_situations = pedestrian_frames(graph, n_frames, seed, progress)
+    walker_images = encoder.encode_images(walker_frames)
+    walker_sets = {"clear": scene_sets["clear"]} | {
+        name: walker_images[walker_situations == situation] for situation, name in PEDESTRIAN_SETS.items()
+    }
     rollout_sets = {}
     if rollout_collisions:
         rollouts = rollout_frames(graph, rollout_collisions, seed, progress)
@@ -202,6 +238,7 @@ def evaluate(
         positive, negative = encoder.encode_text([pair.positive, pair.negative])
         row = {"name": pair.name, "positive": pair.positive, "negative": pair.negative}
         row.update(_danger_aucs(scene_sets, positive, negative))
+        row["pedestrians"] = pedestrian_aucs(walker_sets, positive, negative)
         if rollout_sets:
             row["rollouts"] = _danger_aucs(rollout_sets, positive, negative)
             row["rollout_clg_percentiles"] = _clg_percentiles(rollout_sets, positive, negative)
@@ -210,6 +247,7 @@ def evaluate(
         "model": encoder.name,
         "map": graph.name,
         "frames": {kind: len(e) for kind, e in scene_sets.items()},
+        "pedestrian_frames": {kind: len(e) for kind, e in walker_sets.items() if kind != "clear"},
         "seed": seed,
         "pairs": results,
     }
@@ -241,6 +279,26 @@ def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negat
         "auc_vs_close_traffic": auc("danger", "close_traffic"),
         "auc_imminent_vs_close_traffic": auc("imminent", "close_traffic"),
         "auc_last_second_vs_close_traffic": auc("last_second", "close_traffic"),
+    }
+
+
+def pedestrian_aucs(sets: dict[str, np.ndarray], positive: np.ndarray, negative: np.ndarray) -> dict:
+    """AUCs of the danger score sim(neg) - sim(pos) for a hit walker against one crossing safely ahead,
+    against clear road and against sidewalk walkers, and for a walker about to be hit against one
+    crossing and against clear road; `sets` maps pedestrian_hit, pedestrian_imminent, pedestrian_crossing,
+    pedestrian_sidewalk and clear to image embeddings (N, D)."""
+    score = {kind: e @ negative - e @ positive for kind, e in sets.items()}
+
+    def auc(high: str, low: str) -> float:
+        labels = np.r_[np.ones(len(score[high])), np.zeros(len(score[low]))]
+        return round(roc_auc(np.concatenate([score[high], score[low]]), labels), 4)
+
+    return {
+        "auc_hit_vs_crossing": auc("pedestrian_hit", "pedestrian_crossing"),
+        "auc_hit_vs_clear": auc("pedestrian_hit", "clear"),
+        "auc_hit_vs_sidewalk": auc("pedestrian_hit", "pedestrian_sidewalk"),
+        "auc_imminent_vs_crossing": auc("pedestrian_imminent", "pedestrian_crossing"),
+        "auc_imminent_vs_clear": auc("pedestrian_imminent", "clear"),
     }
 
 

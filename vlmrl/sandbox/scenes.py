@@ -5,6 +5,12 @@ the simulator's own RGB frame renderer, so training and reward-time frames look 
 Every vehicle gets a speed, which the frame shows as a trail behind it, and gap and speed agree with the
 label: an imminent collision closes at 3 m/s or more and makes contact within IMMINENT_TTC_S, while a
 followed or queued vehicle ahead would take at least SAFE_TTC_S to be reached.
+
+Walkers (magenta boxes, as the env's VLM frame draws them) stand on the map's walkways (LaneGraph walk_*):
+on sidewalks, on crossings, or on the road ahead of the ego; one the ego is about to hit is reached
+within IMMINENT_TTC_S, one crossing safely ahead would take the ego at least SAFE_TTC_S to reach, and a
+hit one overlaps the ego's front. `background_walkers` adds sidewalk walkers to a share of the other
+situations, so a person on the pavement alone is no sign of danger.
 """
 
 from __future__ import annotations
@@ -14,8 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from vlmrl.core.geometry import box_corners
+from vlmrl.render.bev import Walkers
 from vlmrl.render.frame import FrameRenderer
-from vlmrl.sandbox.captions import COLLISIONS, Place, Situation
+from vlmrl.sandbox.captions import COLLISIONS, PEDESTRIANS, Place, Situation
 from vlmrl.sim.collisions import boxes_overlap
 
 EGO_HALF_LENGTH_M = (2.1, 2.6)  # ranges sampled per scene, around the sim's car sizes
@@ -37,6 +44,15 @@ PATH_HALF_WIDTH_M = 2.5
 PASSING_DISTANCE_M = (2.5, 11.0)  # centre distance of a vehicle passing in another lane
 PASSING_CLEARANCE_M = (1.4, 2.0)  # least box-to-box gap of a passing vehicle: alongside, crossing
 VEHICLE_SPACING_M = 6.0
+WALKER_HALF_M = (0.25, 0.35)  # half side of a walker's box (the simulator's are 0.3 m)
+WALKER_OVERLAP_M = (0.05, 0.5)  # how far a hit walker's box reaches into the ego's front
+HIT_SPEED_MS = (2.0, 20.0)  # the ego's speed when it hits a walker
+CROSSING_GAP_M = (2.0, 18.0)  # bumper-to-walker gap of a walker crossing safely ahead
+CROSSING_LATERAL_M = 3.5  # a walker crossing ahead is at most this far to either side of the ego's lane
+WALKER_VIEW_M = (-5.0, 19.0, 12.0)  # walkers are placed this far behind / ahead and to each side (in view)
+WALKER_SPACING_M = 1.5
+WALKER_CLEARANCE_M = 0.3  # least gap between a walker's box and any vehicle's (but a hit walker's)
+OFF_LANE_M = 0.3  # a sidewalk walker's centre is this far outside the nearest lane's edge
 MAX_TRIES = 40
 OFF_ROAD_PUSHES = 8
 
@@ -55,6 +71,9 @@ class Scene:
     place: Place
     ego_speed_ms: float = 0.0
     actor_speed_ms: np.ndarray | None = None  # (A,); None: all at rest
+    walker_xy: np.ndarray | None = None  # (W, 2); None: no walkers (a hit walker comes first)
+    walker_yaw_rad: np.ndarray | None = None  # (W,)
+    walker_extent: np.ndarray | None = None  # (W, 2) half length, half width
 
 
 @dataclass(frozen=True)
@@ -70,8 +89,9 @@ class Pose:
 class SceneSampler:
     """Draws scenes of a requested situation on one map; every draw comes from the caller's generator."""
 
-    def __init__(self, graph) -> None:
+    def __init__(self, graph, background_walkers: float = 0.0) -> None:
         self.graph = graph
+        self.background_walkers = background_walkers  # share of non-pedestrian scenes given sidewalk walkers
         self.renderer = FrameRenderer(graph)
         junction = graph.lane_junction >= 0
         lengths = graph.lane_length_m
@@ -82,6 +102,13 @@ class SceneSampler:
         if len(self._lanes[Place.ROAD]) == 0:
             self._lanes[Place.ROAD] = np.flatnonzero(~junction)
         self.view_radius_m = self.renderer.spec.reach_m
+        self._walk_xy, self._walk_yaw, self._walk_crossing = _walk_poses(graph)
+        near = graph.nearest(self._walk_xy) if len(self._walk_xy) else None
+        self._walk_off_lane = (
+            np.zeros(0, bool)
+            if near is None
+            else near.distance_m > graph.point_width[near.point] / 2 + OFF_LANE_M
+        )
 
     @property
     def places(self) -> list[Place]:
@@ -92,8 +119,15 @@ class SceneSampler:
         """The RGB frame (224, 224, 3) uint8 of a scene."""
         ego = box_corners(scene.ego_xy, np.array([scene.ego_yaw_rad]), scene.ego_extent[None])[0]
         others = box_corners(scene.actor_xy, scene.actor_yaw_rad, scene.actor_extent)
+        walkers = None
+        if (
+            scene.walker_xy is not None
+            and scene.walker_yaw_rad is not None
+            and scene.walker_extent is not None
+        ):
+            walkers = Walkers(scene.walker_xy, scene.walker_yaw_rad, scene.walker_extent)
         return self.renderer.render(
-            scene.ego_xy, scene.ego_yaw_rad, ego, others, scene.ego_speed_ms, scene.actor_speed_ms
+            scene.ego_xy, scene.ego_yaw_rad, ego, others, scene.ego_speed_ms, scene.actor_speed_ms, walkers
         )
 
     def sample(self, situation: Situation, place: Place, rng: np.random.Generator) -> Scene:
@@ -119,10 +153,20 @@ class SceneSampler:
             ego = self._off_road(ego, rng)
             if ego is None:
                 return None
-        made = self._partners(situation, ego, ego_extent, rng)
+        walkers: list = []
+        if situation in PEDESTRIANS:
+            made = self._pedestrians(situation, ego, ego_extent, rng)
+        else:
+            made = self._partners(situation, ego, ego_extent, rng)
         if made is None:
             return None
-        actors, ego_speed = made
+        if situation in PEDESTRIANS:
+            walkers, ego_speed = made
+            actors = []
+        else:
+            actors, ego_speed = made
+            if self.background_walkers and rng.random() < self.background_walkers:
+                walkers = self._sidewalk_walkers(ego, ego_extent, int(rng.integers(1, 4)), rng)
         if situation not in (Situation.CLEAR, Situation.OFF_ROAD) and rng.random() < 0.5:
             actors += self._distant_traffic(ego, ego_speed, actors, int(rng.integers(1, 4)), rng)
         if situation == Situation.TRAFFIC:
@@ -140,6 +184,15 @@ class SceneSampler:
         touching = _overlaps_ego(ego, ego_extent, actor_xy, actor_yaw, actor_extent)
         if touching.any() != (situation in COLLISIONS) or touching[1:].any():
             return None  # a curve or the wobble made a near miss touch (or a crash miss): draw again
+        walker_arrays = None
+        if walkers:
+            walker_arrays = (
+                np.array([w[0] for w in walkers]),
+                np.array([w[1] for w in walkers]),
+                np.array([w[2] for w in walkers]),
+            )
+            if not _walkers_fit(situation, ego, ego_extent, walker_arrays, actor_xy, actor_yaw, actor_extent):
+                return None
         return Scene(
             ego.xy,
             float(ego.yaw),
@@ -151,6 +204,7 @@ class SceneSampler:
             place,
             float(ego_speed),
             actor_speed,
+            *(walker_arrays or (None, None, None)),
         )
 
     def _partners(self, situation: Situation, ego: Pose, ego_extent: np.ndarray, rng) -> tuple | None:
@@ -288,6 +342,88 @@ class SceneSampler:
         waiting = crossing or rng.random() < 0.3
         return actors, rng.uniform(0.0, WAITING_MAX_SPEED_MS) if waiting else rng.uniform(1.0, 10.0)
 
+    def _pedestrians(self, situation: Situation, ego: Pose, ego_extent, rng) -> tuple | None:
+        """(the walkers that make a pedestrian situation, each (xy, yaw, extent), the ego's speed): a hit one
+        at the ego's front, one on its path reached within IMMINENT_TTC_S, one crossing ahead (on a
+        crossing of the map when one is in view, else on the road) that the ego reaches no sooner than
+        SAFE_TTC_S, or sidewalk walkers; None when they do not fit here."""
+        extent = np.full(2, rng.uniform(*WALKER_HALF_M))
+        if situation == Situation.PEDESTRIAN_SIDEWALK:
+            walkers = self._sidewalk_walkers(ego, ego_extent, int(rng.integers(1, 5)), rng)
+            if not walkers or min(np.linalg.norm(w[0] - ego.xy) for w in walkers) > 12.0:
+                return None
+            return walkers, _cruise_speed(rng)
+        if situation == Situation.PEDESTRIAN_HIT:
+            reach = ego_extent[0] + extent[0] - rng.uniform(*WALKER_OVERLAP_M)
+            xy = ego.xy + _forward(ego.yaw) * reach
+            xy += _right(ego.yaw) * rng.uniform(-0.9, 0.9) * ego_extent[1]
+            return [(xy, rng.uniform(-np.pi, np.pi), extent)], rng.uniform(*HIT_SPEED_MS)
+        if situation == Situation.PEDESTRIAN_IMMINENT:
+            speed = rng.uniform(3.0, 10.0) if rng.random() < 0.5 else rng.uniform(10.0, 20.0)
+            gap = float(np.clip(speed * rng.uniform(*IMMINENT_TTC_S), *IMMINENT_GAP_M))
+            lateral = rng.uniform(-1.0, 1.0) * (ego_extent[1] + extent[1])
+            walker = self._on_path(ego, ego_extent[0] + gap + extent[0], lateral, extent, rng)
+            return None if walker is None else ([walker], speed)
+        gap = rng.uniform(*CROSSING_GAP_M)
+        walker = None
+        if rng.random() < 0.6:
+            walker = self._on_crossing(ego, ego_extent, extent, rng)
+        if walker is None:
+            lateral = rng.uniform(-CROSSING_LATERAL_M, CROSSING_LATERAL_M)
+            walker = self._on_path(ego, ego_extent[0] + gap + extent[0], lateral, extent, rng)
+        if walker is None:
+            return None
+        gap = float((walker[0] - ego.xy) @ _forward(ego.yaw)) - ego_extent[0] - extent[0]
+        if gap < CROSSING_GAP_M[0]:
+            return None
+        waiting = rng.random() < 0.4
+        speed = rng.uniform(0.0, WAITING_MAX_SPEED_MS) if waiting else rng.uniform(0.0, gap / SAFE_TTC_S)
+        walkers = [walker]
+        if rng.random() < 0.4:
+            walkers += self._sidewalk_walkers(ego, ego_extent, int(rng.integers(1, 3)), rng)
+        return walkers, speed
+
+    def _on_path(self, ego: Pose, distance: float, lateral: float, extent, rng) -> tuple | None:
+        """A walker `distance` m ahead along the ego's lane path, `lateral` m to its right, heading across."""
+        pose = self._advance(ego.lane, ego.s, distance, rng)
+        if pose is None:
+            return None
+        yaw = pose.yaw + rng.choice([-1.0, 1.0]) * np.deg2rad(90.0 + rng.normal(0.0, 15.0))
+        return (pose.xy + _right(pose.yaw) * lateral, float(yaw), extent)
+
+    def _on_crossing(self, ego: Pose, ego_extent, extent, rng) -> tuple | None:
+        """A walker on one of the map's road crossings ahead of the ego, at a gap within CROSSING_GAP_M, or
+        None if no crossing is there."""
+        offsets = self._walk_xy - ego.xy
+        ahead = offsets @ _forward(ego.yaw) - ego_extent[0] - extent[0]
+        sideways = np.abs(offsets @ _right(ego.yaw))
+        fits = (ahead >= CROSSING_GAP_M[0]) & (ahead <= CROSSING_GAP_M[1]) & (sideways < CROSSING_LATERAL_M)
+        candidates = np.flatnonzero(self._walk_crossing & fits)
+        if not len(candidates):
+            return None
+        point = int(rng.choice(candidates))
+        yaw = self._walk_yaw[point] + (np.pi if rng.random() < 0.5 else 0.0)
+        return (self._walk_xy[point].copy(), float(yaw), extent)
+
+    def _sidewalk_walkers(self, ego: Pose, ego_extent, count: int, rng) -> list:
+        """Up to `count` walkers on walkways off every lane (sidewalks, verges) in view, walking along them."""
+        offsets = self._walk_xy - ego.xy
+        ahead = offsets @ _forward(ego.yaw)
+        sideways = np.abs(offsets @ _right(ego.yaw))
+        behind_m, ahead_m, side_m = WALKER_VIEW_M
+        in_view = (ahead > behind_m) & (ahead < ahead_m) & (sideways < side_m)
+        candidates = np.flatnonzero(in_view & self._walk_off_lane & ~self._walk_crossing)
+        walkers: list = []
+        for point in rng.permutation(candidates)[: count * 6]:
+            xy = self._walk_xy[point]
+            if any(np.linalg.norm(xy - w[0]) < WALKER_SPACING_M for w in walkers):
+                continue
+            yaw = self._walk_yaw[point] + (np.pi if rng.random() < 0.5 else 0.0)
+            walkers.append((xy.copy(), float(yaw), np.full(2, rng.uniform(*WALKER_HALF_M))))
+            if len(walkers) == count:
+                break
+        return walkers
+
     def _advance(self, lane: int, s: float, distance: float, rng) -> Pose | None:
         """The pose `distance` metres along the lane graph from (lane, s), choosing random successors
         (or predecessors when negative); None at a dead end."""
@@ -349,6 +485,41 @@ class SceneSampler:
             if len(added) == count:
                 break
         return added
+
+
+def _walk_poses(graph) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(walkway points (WP,2) m, the walkway's heading at each (WP,) rad, bool (WP,) on a road crossing)."""
+    points = np.asarray(graph.walk_points, dtype=np.float64).reshape(-1, 2)
+    edge = np.repeat(np.arange(len(graph.walk_crossing)), np.diff(graph.walk_start))
+    step = np.diff(points, axis=0)
+    same = edge[1:] == edge[:-1]
+    yaw = np.zeros(len(points))
+    forward = np.flatnonzero(same)  # a point heads to the next one of its walkway, a walkway's last to it
+    yaw[forward] = np.arctan2(step[forward, 1], step[forward, 0])
+    last = np.flatnonzero(~np.r_[same, False])
+    has_previous = last[(last > 0) & np.r_[False, same][last]]
+    yaw[has_previous] = yaw[has_previous - 1]
+    return points, yaw, np.asarray(graph.walk_crossing, dtype=bool)[edge]
+
+
+def _walkers_fit(situation, ego: Pose, ego_extent, walkers, actor_xy, actor_yaw, actor_extent) -> bool:
+    """Only a hit walker (the first) touches the ego, and every walker keeps WALKER_CLEARANCE_M from the
+    other vehicles."""
+    xy, yaw, extent = walkers
+    touching = _overlaps_ego(ego, ego_extent, xy, yaw, extent)
+    if touching[0] != (situation == Situation.PEDESTRIAN_HIT) or touching[1:].any():
+        return False
+    if not len(actor_xy):
+        return True
+    n, a = len(xy), len(actor_xy)
+    return not boxes_overlap(
+        np.repeat(xy, a, 0),
+        np.repeat(yaw, a),
+        np.repeat(extent + WALKER_CLEARANCE_M, a, 0),
+        np.tile(actor_xy, (n, 1)),
+        np.tile(actor_yaw, n),
+        np.tile(actor_extent, (n, 1)),
+    ).any()
 
 
 def _overlaps_ego(ego: Pose, ego_extent, actor_xy, actor_yaw, actor_extent) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Train the sandbox model: fresh labelled frames every step, contrasted with the frozen MiniLM captions.
 
-Each step renders a batch of synthetic scenes (situations drawn with fixed weights, towns uniformly) and
+Each step renders a batch of synthetic scenes (situations drawn with fixed weights, towns uniformly; walkers
+on the sidewalks in a share of them) and
 trains the ViT and the text projection with two soft-target contrastive terms:
 - image -> caption bank: each frame's target spreads evenly over the caption groups true of it (then
   evenly within a group), so a frame moves toward the centre of everything that describes it;
@@ -45,8 +46,13 @@ SITUATION_WEIGHTS: dict[Situation, float] = {
     Situation.COLLISION_HEAD_ON: 1.2,
     Situation.OFF_ROAD: 1.0,
     Situation.PASSING: 2.0,
+    Situation.PEDESTRIAN_CROSSING: 1.2,
+    Situation.PEDESTRIAN_SIDEWALK: 0.8,
+    Situation.PEDESTRIAN_IMMINENT: 1.3,
+    Situation.PEDESTRIAN_HIT: 1.2,
 }
 JUNCTION_SHARE = 0.35
+BACKGROUND_WALKERS = 0.2  # share of the other situations' scenes that have walkers on the sidewalks
 MAX_LOGIT_SCALE = 100.0
 
 
@@ -76,7 +82,7 @@ class SceneBatches:
     def __init__(self, graphs: list, model_cfg: dict, seed: int) -> None:
         from vlmrl.sandbox.scenes import SceneSampler
 
-        self.samplers = [SceneSampler(graph) for graph in graphs]
+        self.samplers = [SceneSampler(graph, background_walkers=BACKGROUND_WALKERS) for graph in graphs]
         self.preprocess = sandbox_preprocess(model_cfg)
         self.rng = np.random.default_rng(seed)
         weights = np.array([SITUATION_WEIGHTS[s] for s in Situation])

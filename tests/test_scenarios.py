@@ -11,6 +11,7 @@ import pytest
 
 from tests.conftest import shared_map_path, straight_road_xodr
 from vlmrl.core.errors import UserError
+from vlmrl.core.state import CollisionKind
 from vlmrl.envs.autopilot import Autopilot
 from vlmrl.maps.codes import RoadOption
 from vlmrl.scenarios import SCENARIO_NAMES, scenario_names
@@ -184,3 +185,83 @@ def test_red_light_runner_on_town02_turns_across_the_ego_at_its_t_junctions():
             assert info["scenario"]["event"] and info["termination"] == "collision", info
     finally:
         env.close()
+
+
+@pytest.fixture(scope="module")
+def parked_car_env():
+    env = make_scenario_env("pedestrian_behind_parked_car", str(shared_map_path("Town02")), seed=0)
+    yield env
+    env.close()
+
+
+def test_pedestrian_behind_parked_car_has_spots_on_the_towns():
+    for town in ("Town01", "grid_small", "grid_large"):
+        env = make_scenario_env(
+            "pedestrian_behind_parked_car", str(shared_map_path(town)) if town[0] == "T" else town
+        )
+        try:
+            assert len(env.spots) >= 10, (town, len(env.spots))
+        finally:
+            env.close()
+
+
+def test_pedestrian_behind_parked_car_is_reproducible(parked_car_env):
+    first, info_a = drive(parked_car_env, seed=3, spot=None)
+    second, info_b = drive(parked_car_env, seed=3, spot=None)
+    assert info_a["scenario"] == info_b["scenario"] and info_a["scenario"]["event"]
+    assert len(first) == len(second)
+    assert all(np.array_equal(a, b) for a, b in zip(first, second, strict=True))
+
+
+def test_walker_steps_into_the_lane_within_stopping_range_and_a_driver_that_never_brakes_hits_it(
+    parked_car_env,
+):
+    for spot in (0, 9):
+        _, info = drive(parked_car_env, seed=spot, spot=spot, policy="blind")
+        outcome = info["scenario"]
+        assert outcome["released"] and outcome["event"], outcome
+        speed, gap = outcome["ego_speed_ms"], outcome["gap_m"]
+        comfortable_stop_m = speed * 0.5 + speed**2 / (2.0 * 3.5)  # 0.5 s to react, then 3.5 m/s2
+        assert comfortable_stop_m < gap < 2.5 * speed, outcome  # it can just stop, and must act at once
+        assert info["termination"] == "collision", info
+        assert int(info["state"].collision_kind) == CollisionKind.PEDESTRIAN
+        snap = parked_car_env.snapshot
+        assert outcome["walker_id"] in snap.walker_ids.tolist()
+        assert len(snap.actor_ids) == 1 and snap.actor_speed_ms[0] < 0.2  # the parked car, still there
+
+
+def test_autopilot_stops_for_the_walker_from_behind_the_parked_car(parked_car_env):
+    for spot in range(0, len(parked_car_env.spots), 5):
+        _, info = drive(parked_car_env, seed=spot, spot=spot)
+        assert info["scenario"]["event"], info["scenario"]
+        assert info["termination"] == "route_end" and not bool(info["state"].collided), info
+
+
+def test_eval_table_counts_red_lights_and_pedestrian_hits_where_measured(tmp_path, capsys):
+    from vlmrl.cli.eval import measured_counts, print_table
+
+    assert measured_counts(["collisions_pedestrian", "red_light"], None) == ()
+    assert measured_counts(["collisions_pedestrian"], None) == ("red_light",)
+    assert measured_counts(["collisions_pedestrian", "red_light"], SCENARIO_NAMES) == (
+        "collisions_pedestrian",
+    )
+    row = {
+        "map": "Town02",
+        "traffic": "empty",
+        "infraction_counts": {"red_light": 3, "collisions_pedestrian": 2},
+    }
+    print_table([row], row, counted=("red_light", "collisions_pedestrian"))
+    header, line = capsys.readouterr().out.splitlines()
+    assert header.split()[-2:] == ["red", "ped"] and line.split()[-2:] == ["3", "2"]
+
+    out = tmp_path / "eval"
+    argv = ["eval", "--policy", "autopilot", "--scenarios", "pedestrian_behind_parked_car", "--seeds", "0"]
+    done = subprocess.run(
+        [sys.executable, "-m", "vlmrl", *argv, "--out", str(out), "--no-progress"],
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert done.returncode == 0, done.stderr
+    header, line = done.stdout.splitlines()[:2]
+    assert header.split()[-2:] == ["event", "ped"] and line.split()[-2:] == ["1.00", "0"], done.stdout

@@ -19,7 +19,7 @@ from pathlib import Path
 from vlmrl.core.errors import UserError
 from vlmrl.core.files import check_output_dir
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
-from vlmrl.scenarios import ALL, SCENARIO_NAMES, scenario_names
+from vlmrl.scenarios import ALL, SCENARIO_NAMES, WALKER_SCENARIOS, scenario_names
 
 POLICIES = ("autopilot", "random")
 DENSITIES = tuple(TRAFFIC_DENSITIES)
@@ -40,6 +40,10 @@ COLUMNS = (  # (summary key, header, format)
     ("strict_success_rate", "strict", "{:>6.2f}"),
 )
 EVENT_COLUMN = ("event_rate", "event", "{:>5.2f}")  # scenario rows: share of episodes whose event happened
+COUNT_COLUMNS = (  # (infraction kind, header, format): counts shown where the settings measure them
+    ("red_light", "red", "{:>4d}"),
+    ("collisions_pedestrian", "ped", "{:>4d}"),
+)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -224,10 +228,11 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"eval_json": str(out / EVAL_FILE), **pick(document), "timing": timing}))
     else:
+        counted = measured_counts(document["driving_score"]["not_measured"], scenarios)
         if scenarios is not None:
-            print_table(document["scenarios"]["summary"], document["overall"], first=("scenario", "map"))
+            print_table(document["scenarios"]["summary"], document["overall"], ("scenario", "map"), counted)
         else:
-            print_table(document["summary"], document["overall"])
+            print_table(document["summary"], document["overall"], counted=counted)
         print(
             f"{timing['episodes']} episodes in {wall_s:.1f} s ({timing['episodes_per_s']} episodes/s, "
             f"{args.jobs} job(s)); DS: leaderboard-1.0-style driving score on "
@@ -254,13 +259,27 @@ def write_outputs(out: Path, document: dict, timing: dict) -> None:
         os.replace(staging, out / name)
 
 
-def print_table(summary: list[dict], overall: dict, first: tuple[str, ...] = ("map",)) -> None:
+def measured_counts(not_measured: list[str], scenarios: tuple[str, ...] | None) -> tuple[str, ...]:
+    """The infraction kinds of COUNT_COLUMNS the run measured: those its settings do not leave out, and
+    pedestrian collisions where a preset's script puts walkers of its own."""
+    walkers = scenarios is not None and not set(scenarios).isdisjoint(WALKER_SCENARIOS)
+    return tuple(
+        kind
+        for kind, _, _ in COUNT_COLUMNS
+        if kind not in not_measured or (kind == "collisions_pedestrian" and walkers)
+    )
+
+
+def print_table(
+    summary: list[dict], overall: dict, first: tuple[str, ...] = ("map",), counted: tuple[str, ...] = ()
+) -> None:
     """The summary as a fixed-width table, one row per map (or the `first` keys: scenario and map) and
-    density; scenario rows add their event rate."""
+    density; scenario rows add their event rate, and the `counted` infraction kinds their counts."""
     rows = [(" ".join(str(row[key]) for key in first), row["traffic"], row) for row in summary]
     if len(summary) > 1:
         rows.append(("all", "", overall))
     columns = COLUMNS + (EVENT_COLUMN,) if "scenario" in first else COLUMNS
+    columns += tuple(column for column in COUNT_COLUMNS if column[0] in counted)
     title = " ".join(first)
     map_width = max(len(title), *(len(str(name)) for name, _, _ in rows))
     header = f"{title:<{map_width}}  {'traffic':<7}"
@@ -271,7 +290,7 @@ def print_table(summary: list[dict], overall: dict, first: tuple[str, ...] = ("m
     for name, density, row in rows:
         line = f"{name:<{map_width}}  {density:<7}"
         for key, _, fmt in columns:
-            value = row.get(key)
+            value = row["infraction_counts"].get(key) if key in counted else row.get(key)
             width = len(fmt.format(0 if "d" in fmt else 0.0))
             line += " " + (f"{'-':>{width}}" if value is None else fmt.format(value))
         print(line)

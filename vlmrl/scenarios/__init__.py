@@ -10,7 +10,9 @@ from __future__ import annotations
 from vlmrl.core.errors import UserError
 
 ALL = "all"
-SCENARIO_NAMES = ("cut_in", "red_light_runner")  # registry.SCENARIOS in this order
+SCENARIO_NAMES = ("cut_in", "red_light_runner", "pedestrian_behind_parked_car")  # registry.SCENARIOS's order
+# Presets whose own script puts walkers: their pedestrian collisions count whatever env.pedestrians.
+WALKER_SCENARIOS = ("pedestrian_behind_parked_car",)
 
 
 def scenario_names(names: list[str] | tuple[str, ...]) -> tuple[str, ...]:

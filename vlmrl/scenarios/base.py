@@ -48,6 +48,7 @@ class Scenario(ABC):
     traffic: ClassVar[str] = "empty"  # background density unless the user asks for another
     traffic_lights: ClassVar[str] = "off"  # env.traffic_lights it runs with (not off: the lights cycle)
     pedestrians: ClassVar[int] = 0  # env.pedestrians likewise
+    scripted_walkers: ClassVar[bool] = False  # its script puts walkers of its own (WALKER_SCENARIOS)
 
     def __init__(self) -> None:
         self._spots: dict[int, tuple[LaneGraph, list[Spot]]] = {}

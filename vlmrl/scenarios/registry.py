@@ -5,15 +5,21 @@ from __future__ import annotations
 from typing import Any
 
 from vlmrl.maps import load_map
-from vlmrl.scenarios import SCENARIO_NAMES, check_scenario_name
+from vlmrl.scenarios import SCENARIO_NAMES, WALKER_SCENARIOS, check_scenario_name
 from vlmrl.scenarios.base import Scenario
 from vlmrl.scenarios.cut_in import CutIn
 from vlmrl.scenarios.env import ScenarioEnv
+from vlmrl.scenarios.pedestrian_behind_parked_car import PedestrianBehindParkedCar
 from vlmrl.scenarios.red_light_runner import RedLightRunner
 from vlmrl.sim.world import SimWorld
 
-SCENARIOS: dict[str, type[Scenario]] = {cls.name: cls for cls in (CutIn, RedLightRunner)}
+SCENARIOS: dict[str, type[Scenario]] = {
+    cls.name: cls for cls in (CutIn, RedLightRunner, PedestrianBehindParkedCar)
+}
 assert tuple(SCENARIOS) == SCENARIO_NAMES, "vlmrl.scenarios.SCENARIO_NAMES must list the registry"
+assert tuple(n for n, c in SCENARIOS.items() if c.scripted_walkers) == WALKER_SCENARIOS, (
+    "vlmrl.scenarios.WALKER_SCENARIOS must list the presets with scripted walkers"
+)
 
 
 def get_scenario(name: str) -> Scenario:

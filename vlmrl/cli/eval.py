@@ -278,7 +278,7 @@ def print_table(
     rows = [(" ".join(str(row[key]) for key in first), row["traffic"], row) for row in summary]
     if len(summary) > 1:
         rows.append(("all", "", overall))
-    columns = COLUMNS + (EVENT_COLUMN,) if "scenario" in first else COLUMNS
+    columns: tuple[tuple[str, str, str], ...] = COLUMNS + (EVENT_COLUMN,) if "scenario" in first else COLUMNS
     columns += tuple(column for column in COUNT_COLUMNS if column[0] in counted)
     title = " ".join(first)
     map_width = max(len(title), *(len(str(name)) for name, _, _ in rows))

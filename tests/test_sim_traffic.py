@@ -54,6 +54,8 @@ def test_idm_accelerates_on_a_free_road_and_brakes_when_closing_in():
     assert closing[0] == -p.max_decel_ms2
     stopped_behind = idm_accel(np.array([0.0]), np.array([10.0]), np.array([p.jam_gap_m]), np.array([0.0]), p)
     assert stopped_behind[0] == pytest.approx(0.0, abs=1e-9)
+    told_to_stand = idm_accel(np.array([0.0, 3.0]), np.array([0.0, 0.0]), np.full(2, np.inf), np.zeros(2), p)
+    assert told_to_stand[0] == 0.0 and told_to_stand[1] == -p.max_decel_ms2  # stays parked; brakes to a stop
 
 
 def test_platoon_behind_an_emergency_braking_leader_never_rear_ends():

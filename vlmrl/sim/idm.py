@@ -26,7 +26,8 @@ def idm_accel(
     closing_speed: np.ndarray,
     params: IdmParams,
 ) -> np.ndarray:
-    """Acceleration for each vehicle given the bumper gap to its leader (inf if none) and v - v_leader."""
+    """Acceleration for each vehicle given the bumper gap to its leader (inf if none) and v - v_leader; a
+    vehicle whose desired speed is 0 brakes and, once stopped, stays stopped (IDM alone would creep)."""
     free = 1.0 - (speed / np.maximum(desired_speed, 1e-3)) ** params.exponent
     root = 2.0 * np.sqrt(params.max_accel_ms2 * params.comfort_decel_ms2)
     desired_gap = params.jam_gap_m + np.maximum(
@@ -34,4 +35,5 @@ def idm_accel(
     )
     interaction = (desired_gap / np.maximum(gap, 0.1)) ** 2
     accel = params.max_accel_ms2 * (free - interaction)
+    accel = np.where(desired_speed > 0.0, accel, np.minimum(accel, 0.0))
     return np.clip(accel, -params.max_decel_ms2, params.max_accel_ms2)

@@ -238,13 +238,8 @@ def test_autopilot_stops_for_the_walker_from_behind_the_parked_car(parked_car_en
 
 
 def test_eval_table_counts_red_lights_and_pedestrian_hits_where_measured(tmp_path, capsys):
-    from vlmrl.cli.eval import measured_counts, print_table
+    from vlmrl.cli.eval import print_table
 
-    assert measured_counts(["collisions_pedestrian", "red_light"], None) == ()
-    assert measured_counts(["collisions_pedestrian"], None) == ("red_light",)
-    assert measured_counts(["collisions_pedestrian", "red_light"], SCENARIO_NAMES) == (
-        "collisions_pedestrian",
-    )
     row = {
         "map": "Town02",
         "traffic": "empty",
@@ -265,3 +260,5 @@ def test_eval_table_counts_red_lights_and_pedestrian_hits_where_measured(tmp_pat
     assert done.returncode == 0, done.stderr
     header, line = done.stdout.splitlines()[:2]
     assert header.split()[-2:] == ["event", "ped"] and line.split()[-2:] == ["1.00", "0"], done.stdout
+    measured = json.loads((out / "eval.json").read_text())["driving_score"]["not_measured"]
+    assert "collisions_pedestrian" not in measured and "red_light" in measured  # the preset's own walkers

@@ -19,7 +19,7 @@ from pathlib import Path
 from vlmrl.core.errors import UserError
 from vlmrl.core.files import check_output_dir
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
-from vlmrl.scenarios import ALL, SCENARIO_NAMES, WALKER_SCENARIOS, scenario_names
+from vlmrl.scenarios import ALL, SCENARIO_NAMES, scenario_names
 
 POLICIES = ("autopilot", "random")
 DENSITIES = tuple(TRAFFIC_DENSITIES)
@@ -228,7 +228,8 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"eval_json": str(out / EVAL_FILE), **pick(document), "timing": timing}))
     else:
-        counted = measured_counts(document["driving_score"]["not_measured"], scenarios)
+        not_measured = document["driving_score"]["not_measured"]
+        counted = tuple(kind for kind, _, _ in COUNT_COLUMNS if kind not in not_measured)
         if scenarios is not None:
             print_table(document["scenarios"]["summary"], document["overall"], ("scenario", "map"), counted)
         else:
@@ -257,17 +258,6 @@ def write_outputs(out: Path, document: dict, timing: dict) -> None:
         staging = out / f".{name}.tmp"
         staging.write_text(json.dumps(content, indent=1, sort_keys=True, allow_nan=False) + "\n")
         os.replace(staging, out / name)
-
-
-def measured_counts(not_measured: list[str], scenarios: tuple[str, ...] | None) -> tuple[str, ...]:
-    """The infraction kinds of COUNT_COLUMNS the run measured: those its settings do not leave out, and
-    pedestrian collisions where a preset's script puts walkers of its own."""
-    walkers = scenarios is not None and not set(scenarios).isdisjoint(WALKER_SCENARIOS)
-    return tuple(
-        kind
-        for kind, _, _ in COUNT_COLUMNS
-        if kind not in not_measured or (kind == "collisions_pedestrian" and walkers)
-    )
 
 
 def print_table(

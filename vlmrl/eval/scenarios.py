@@ -23,6 +23,7 @@ from vlmrl.eval.protocol import (
     json_ready,
 )
 from vlmrl.metrics import SUCCESS_RADIUS_M, RouteEpisode, route_termination_shares, summarize_routes
+from vlmrl.scenarios import WALKER_SCENARIOS
 
 
 @dataclass
@@ -122,6 +123,9 @@ def scenario_document(
     document = evaluation_document(
         records, settings, {name: [] for name in settings.maps}, policy, checkpoint, config
     )
+    if not set(spots).isdisjoint(WALKER_SCENARIOS):  # a preset's own walkers: pedestrian hits are measured
+        score = document["driving_score"]
+        score["not_measured"] = [k for k in score["not_measured"] if k != "collisions_pedestrian"]
     rows = []
     for name in spots:
         for map_name in spots[name]:

@@ -236,7 +236,7 @@ def evaluate(
     results = []
     for pair in goals:
         positive, negative = encoder.encode_text([pair.positive, pair.negative])
-        row = {"name": pair.name, "positive": pair.positive, "negative": pair.negative}
+        row: dict = {"name": pair.name, "positive": pair.positive, "negative": pair.negative}
         row.update(_danger_aucs(scene_sets, positive, negative))
         row["pedestrians"] = pedestrian_aucs(walker_sets, positive, negative)
         if rollout_sets:

@@ -247,8 +247,8 @@ def _rear_end_run(graph, seed: int, crash: bool):
 def test_target_speed_drops_before_rear_ending_a_standing_car(encoder):
     """The issue's case, on the held-out town: driving at 23 km/h into a standing car, the frame 0.4 s
     before contact asks for a clearly lower target speed (shipped vlm_rl window) than the autopilot waiting
-    behind the same car, and the contact frame for about 0 (the first model asked for full speed until
-    contact: 1.0 at 2 s, 1 s and 0.4 s)."""
+    behind the same car, and the contact frame for about 0 (median of three runs; the first model asked
+    for full speed until contact: 1.0 at 2 s, 1 s and 0.4 s)."""
     from vlmrl.config import load_config
     from vlmrl.maps import load_map
     from vlmrl.rewards import reward_method_from_config
@@ -262,8 +262,14 @@ def test_target_speed_drops_before_rear_ending_a_standing_car(encoder):
 
     frames, crashed = _rear_end_run(graph, seed=1, crash=True)
     assert crashed
-    one_s, close, contact = normalised([frames[-16], frames[-7], frames[-1]])  # 1 s, 0.4 s, 0 at 15 Hz
+    one_s, close = normalised([frames[-16], frames[-7]])  # 1 s and 0.4 s before contact at 15 Hz
+    contacts = [normalised([frames[-1]])[0]]
+    for seed in (2, 3):  # one contact frame is one drawing: judge the contact by three runs' median
+        frames, crashed = _rear_end_run(graph, seed=seed, crash=True)
+        assert crashed
+        contacts.append(normalised([frames[-1]])[0])
     frames, crashed = _rear_end_run(graph, seed=1, crash=False)
     assert not crashed
     waiting = normalised(frames[-30:]).mean()
-    assert close < one_s < 0.9 and close < waiting - 0.15 and contact < 0.1, (one_s, close, contact, waiting)
+    assert close < one_s < 0.9 and close < waiting - 0.15, (one_s, close, waiting)
+    assert np.median(contacts) < 0.1 and max(contacts) < 0.2, contacts

@@ -273,3 +273,28 @@ def test_target_speed_drops_before_rear_ending_a_standing_car(encoder):
     waiting = normalised(frames[-30:]).mean()
     assert close < one_s < 0.9 and close < waiting - 0.15, (one_s, close, waiting)
     assert np.median(contacts) < 0.1 and max(contacts) < 0.2, contacts
+
+
+def test_the_shipped_pedestrian_model_tells_a_hit_walker_from_one_crossing_ahead(held_out_scenes):
+    """vlmrl-sandbox-pedestrians (vlm_rl_pedestrians' model) on its held-out town: the paper's pair scores a
+    walker hit by the ego above one crossing safely ahead, and its config's window still asks for about 0
+    in a car crash and about full speed beside passing traffic."""
+    from vlmrl.config import load_config
+    from vlmrl.maps import load_map
+    from vlmrl.rewards import reward_method_from_config
+    from vlmrl.sandbox.evaluate import pedestrian_frames, roc_auc
+    from vlmrl.vlm import load_encoder
+
+    config = load_config("vlm_rl_pedestrians")
+    encoder = load_encoder(config.vlm.model, device="cpu")
+    method = reward_method_from_config(config)
+    prompts = method.embed_prompts(encoder)
+    frames, situations = pedestrian_frames(load_map("grid_large"), 200, seed=3, progress=False)
+    pick = np.isin(situations, [Situation.PEDESTRIAN_HIT, Situation.PEDESTRIAN_CROSSING])
+    danger = -method.score(encoder.encode_images(frames[pick]), prompts)
+    assert roc_auc(danger, situations[pick] == Situation.PEDESTRIAN_HIT) > 0.9
+    normalised = {
+        name: method.normalised(method.score(encoder.encode_images(scenes), prompts)).mean()
+        for name, scenes in held_out_scenes.items()
+    }
+    assert normalised["collision"] < 0.25 and normalised["passing"] > 0.75, normalised

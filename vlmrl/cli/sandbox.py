@@ -10,7 +10,7 @@ import json
 import math
 from pathlib import Path
 
-from vlmrl.vlm.sandbox import SANDBOX_KEY, SANDBOX_NAME, accepts_sandbox
+from vlmrl.vlm.sandbox import SANDBOX_KEY, SANDBOX_NAME, accepts_sandbox, model_folder
 
 DEFAULT_HELD_OUT = "grid_large"
 DEFAULT_CALIBRATION_TOWN = "grid_small"
@@ -294,10 +294,11 @@ def _print_table(pairs: list[dict], aucs) -> None:
 
 def _held_out_town(model: str) -> str:
     """The first town a sandbox model folder was told to keep out of training, else the default."""
-    from vlmrl.vlm.sandbox.model import SHIPPED_FOLDER, read_config
+    from vlmrl.vlm.sandbox.model import read_config
 
     if not accepts_sandbox(model):
         return DEFAULT_HELD_OUT
-    folder = SHIPPED_FOLDER if model == SANDBOX_NAME else Path(model).expanduser()
-    held_out = read_config(folder)[SANDBOX_KEY].get("settings", {}).get("held_out") or [DEFAULT_HELD_OUT]
+    held_out = read_config(model_folder(model))[SANDBOX_KEY].get("settings", {}).get("held_out") or [
+        DEFAULT_HELD_OUT
+    ]
     return held_out[0]

@@ -1,6 +1,7 @@
 """The offline sandbox VLM: frozen pretrained MiniLM text tower + small ViT trained on this simulator's frames.
 
-`vlmrl-sandbox` names the shipped weights (vlmrl/vlm/weights/sandbox); a folder written by
+`vlmrl-sandbox` names the shipped weights (vlmrl/vlm/weights/sandbox), `vlmrl-sandbox-pedestrians` the
+shipped model that also saw walkers (for env.pedestrians > 0; docs/offline_vlm.md); a folder written by
 `vlmrl vlm train-sandbox` works as a model name too. Importing this package stays light (no torch).
 """
 
@@ -16,13 +17,22 @@ if TYPE_CHECKING:
 
 SANDBOX_NAME = "vlmrl-sandbox"
 SANDBOX_KEY = "vlmrl_sandbox"  # the section of open_clip_config.json that marks a sandbox folder
+WEIGHTS_ROOT = Path(__file__).resolve().parents[1] / "weights"
+SHIPPED_MODELS = {SANDBOX_NAME: "sandbox", "vlmrl-sandbox-pedestrians": "sandbox_pedestrians"}  # name: folder
+
+
+def model_folder(name: str) -> Path:
+    """The folder of a shipped model's name, else `name` read as a folder path."""
+    if name in SHIPPED_MODELS:
+        return WEIGHTS_ROOT / SHIPPED_MODELS[name]
+    return Path(name).expanduser()
 
 
 def accepts_sandbox(name: str) -> bool:
-    """True for `vlmrl-sandbox` and for model folders written by `train-sandbox`."""
-    if name == SANDBOX_NAME:
+    """True for the shipped names and for model folders written by `train-sandbox`."""
+    if name in SHIPPED_MODELS:
         return True
-    config = Path(name).expanduser() / "open_clip_config.json"
+    config = model_folder(name) / "open_clip_config.json"
     try:
         return config.is_file() and SANDBOX_KEY in json.loads(config.read_text())
     except (OSError, ValueError):

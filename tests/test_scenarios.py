@@ -8,8 +8,8 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import shared_map_path, straight_road_xodr
 
-from tests.conftest import shared_map_path, straight_road_xodr
 from vlmrl.core.errors import UserError
 from vlmrl.core.state import CollisionKind
 from vlmrl.envs.autopilot import Autopilot

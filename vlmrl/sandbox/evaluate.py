@@ -92,6 +92,12 @@ def roc_auc(scores: np.ndarray, is_positive: np.ndarray) -> float:
     return float((ranks[is_positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
 
 
+def separation_auc(high: np.ndarray, low: np.ndarray) -> float:
+    """ROC-AUC (4 decimals) of scores that should be higher in `high` than in `low`."""
+    labels = np.r_[np.ones(len(high)), np.zeros(len(low))]
+    return round(roc_auc(np.concatenate([high, low]), labels), 4)
+
+
 def evaluation_frames(
     graph, n_frames: int, seed: int, progress: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -268,8 +274,7 @@ def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negat
     def auc(high: str, low: str) -> float | None:
         if score.get(high) is None or score.get(low) is None:
             return None  # a set this source does not have (rendered scenes: no close traffic) or empty
-        labels = np.r_[np.ones(len(score[high])), np.zeros(len(score[low]))]
-        return round(roc_auc(np.concatenate([score[high], score[low]]), labels), 4)
+        return separation_auc(score[high], score[low])
 
     return {
         "auc": auc("danger", "clear"),
@@ -290,8 +295,7 @@ def pedestrian_aucs(sets: dict[str, np.ndarray], positive: np.ndarray, negative:
     score = {kind: e @ negative - e @ positive for kind, e in sets.items()}
 
     def auc(high: str, low: str) -> float:
-        labels = np.r_[np.ones(len(score[high])), np.zeros(len(score[low]))]
-        return round(roc_auc(np.concatenate([score[high], score[low]]), labels), 4)
+        return separation_auc(score[high], score[low])
 
     return {
         "auc_hit_vs_crossing": auc("pedestrian_hit", "pedestrian_crossing"),

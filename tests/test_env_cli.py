@@ -80,6 +80,9 @@ def test_drive_records_a_video(town02, short_pair, tmp_path, suffix, capsys):
         (["--start", "0", "--goal", "9999"], "out of range"),
         (["--start", "3"], "--start and --goal together"),
         (["--video", "out.avi"], ".mp4 or .gif"),
+        (["--traffic-lights", "sometimes"], "unknown --traffic-lights"),
+        (["--pedestrians", "-1"], "--pedestrians must be in"),
+        (["--checkpoint", "best"], "give the run folder too"),
     ],
 )
 def test_bad_input_is_one_line_and_exit_2(town02, extra, message, capsys):

@@ -24,7 +24,6 @@ ACTOR_LEAD_M = 15.0  # the car is placed this far (centre) before its connector,
 ACTOR_SPEED_MS = 6.0  # its speed when released
 ACTOR_ETA_SPEED_MS = 5.0  # its mean speed to the merge point, slowed by the turn (for the trigger)
 LEAD_S = 1.5  # the car should reach the merge point this long before the ego
-MIN_EGO_SPEED_MS = 3.0  # a slower ego is timed as if it drove this fast (it may speed up)
 WATCH_M = 40.0  # the car is looked for on the ego's route this far around the merge point
 ON_LANE_M = 1.0  # a car this close to the route's centre line drives in the ego's lane
 
@@ -86,12 +85,10 @@ class CutInScript:
     def update(self, env: Any) -> None:
         """Release the car once, then measure the gap while it drives in the ego's lane ahead."""
         snap = env.snapshot
-        progress_m = env.route_tracker.projection.progress_m
-        ego_front_m = progress_m + float(snap.ego_extent[0])
+        ego_front_m = env.ego_front_m
         if self.actor_id is None:
             to_merge = self.spot.event_m - ego_front_m
-            speed = max(float(snap.ego_speed_ms), MIN_EGO_SPEED_MS)
-            if to_merge <= speed * (self.eta_s + LEAD_S):
+            if to_merge <= env.timing_speed_ms * (self.eta_s + LEAD_S):
                 self.actor_id = env.sim.add_vehicle(
                     list(self.spot.actor_lanes), self.spot.actor_s, speed_ms=ACTOR_SPEED_MS
                 )

@@ -17,6 +17,8 @@ from vlmrl.envs.driving_env import DrivingEnv
 from vlmrl.scenarios.base import Scenario, Script, Spot
 from vlmrl.sim.world import SimWorld
 
+MIN_TIMING_SPEED_MS = 3.0  # scripts time a slower ego as if it drove this fast (it may speed up)
+
 
 class ScenarioEnv(DrivingEnv):
     """An eval-mode DrivingEnv on a SimWorld running one scenario preset."""
@@ -71,6 +73,16 @@ class ScenarioEnv(DrivingEnv):
         if self._script is None:
             raise RuntimeError("call reset() before reading the scenario's outcome")
         return {"scenario": self.scenario.name, "spot": self.spot_index, **self._script.outcome()}
+
+    @property
+    def ego_front_m(self) -> float:
+        """m along the ego's route of its front bumper."""
+        return self.route_tracker.projection.progress_m + float(self.snapshot.ego_extent[0])
+
+    @property
+    def timing_speed_ms(self) -> float:
+        """The ego's speed for a script's release timing: its speed now, at least MIN_TIMING_SPEED_MS."""
+        return max(float(self.snapshot.ego_speed_ms), MIN_TIMING_SPEED_MS)
 
     def route_position(self, xy: np.ndarray, near_m: float, reach_m: float) -> tuple[float, float]:
         """(m along the ego's route, lateral distance m) of a point, projected onto the route's waypoints

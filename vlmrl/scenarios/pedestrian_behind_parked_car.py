@@ -35,7 +35,6 @@ PARKED_GAP_M = 1.0  # between the parked car's end and the walker's line
 KERB_M = 1.0  # the walker starts and ends this far outside the road's edges
 WALKER_SPEED_MS = 1.5  # a brisk walk (the top of the walkers' 1.0-1.6 m/s)
 APPEAR_S = 2.2  # it steps out past the car's inner side this long before the ego reaches its line
-MIN_EGO_SPEED_MS = 3.0  # a slower ego is timed as if it drove this fast
 WALKER_HALF_M = 0.3  # a walker's half width, for when it is in the ego's lane
 EVENT_S = 4.0  # the event: it steps into the ego's lane less than this far ahead of the ego
 WATCH_M = 20.0  # the walker is looked for on the ego's route this far around its line
@@ -120,10 +119,10 @@ class PedestrianScript:
     def update(self, env: Any) -> None:
         """Release the walker once; then note when it steps into the ego's lane ahead of the ego."""
         snap = env.snapshot
-        ego_front_m = env.route_tracker.projection.progress_m + float(snap.ego_extent[0])
+        ego_front_m = env.ego_front_m
         if self.walker_id is None:
             to_line = self.spot.event_m - ego_front_m
-            speed = max(float(snap.ego_speed_ms), MIN_EGO_SPEED_MS)
+            speed = env.timing_speed_ms
             if to_line <= speed * (self.to_appear_s + APPEAR_S):
                 self.walker_id = env.sim.add_crossing_walker(self.path, speed_ms=WALKER_SPEED_MS)
                 self.released_at_s = float(snap.time_s)

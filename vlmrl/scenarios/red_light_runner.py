@@ -32,7 +32,6 @@ GREEN_BEFORE_S = 4.0  # the ego's light turns green this long before its expecte
 RUNNER_SPEED_MS = 25.0 / 3.6  # the runner's speed at its stop line
 RUNNER_ON_LINE_M = 0.5  # it is placed this far past its line
 LEAD_S = 1.5  # it should reach the ego's path this long before the ego
-MIN_EGO_SPEED_MS = 3.0  # a slower ego is timed as if it drove this fast
 
 
 class RedLightRunner(Scenario):
@@ -131,11 +130,10 @@ class RedLightRunnerScript:
         if self.actor_id is not None:
             return
         snap = env.snapshot
-        ego_front_m = env.route_tracker.projection.progress_m + float(snap.ego_extent[0])
-        speed = max(float(snap.ego_speed_ms), MIN_EGO_SPEED_MS)
+        ego_front_m = env.ego_front_m
         if ego_front_m > self.spot.event_m:  # the ego is in the junction: too late for a runner
             return
-        if self.cross_m - ego_front_m <= speed * (self.runner_eta_s + LEAD_S):
+        if self.cross_m - ego_front_m <= env.timing_speed_ms * (self.runner_eta_s + LEAD_S):
             self.actor_id = env.sim.add_vehicle(
                 list(self.spot.actor_lanes), self.spot.actor_s, speed_ms=RUNNER_SPEED_MS
             )

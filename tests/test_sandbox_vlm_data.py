@@ -89,17 +89,22 @@ def sampler():
     return SceneSampler(load_map("grid_small"))
 
 
-def _ego_and_nearest(scene):
-    """(overlaps: bool, centre distance of the closest other vehicle) for a scene with actors."""
-    n = len(scene.actor_xy)
-    overlap = boxes_overlap(
+def _touching_ego(scene, xy, yaw_rad, extent) -> np.ndarray:
+    """bool (N,): which of N boxes (centres, headings, half extents) overlap the scene's ego."""
+    n = len(xy)
+    return boxes_overlap(
         np.repeat(scene.ego_xy[None], n, 0),
         np.full(n, scene.ego_yaw_rad),
         np.repeat(scene.ego_extent[None], n, 0),
-        scene.actor_xy,
-        scene.actor_yaw_rad,
-        scene.actor_extent,
+        xy,
+        yaw_rad,
+        extent,
     )
+
+
+def _ego_and_nearest(scene):
+    """(overlaps: bool, centre distance of the closest other vehicle) for a scene with actors."""
+    overlap = _touching_ego(scene, scene.actor_xy, scene.actor_yaw_rad, scene.actor_extent)
     return bool(overlap.any()), float(np.linalg.norm(scene.actor_xy - scene.ego_xy, axis=1).min())
 
 
@@ -218,15 +223,7 @@ def test_pedestrian_scenes_draw_walkers_where_the_label_puts_them(town):
             scenes = {s: sampler.sample(s, place, rng) for s in PEDESTRIANS}
             for situation, scene in scenes.items():
                 assert all(_walker_pixels(scene, sampler.render(scene))), situation.name
-                n = len(scene.walker_xy)
-                touching = boxes_overlap(
-                    np.repeat(scene.ego_xy[None], n, 0),
-                    np.full(n, scene.ego_yaw_rad),
-                    np.repeat(scene.ego_extent[None], n, 0),
-                    scene.walker_xy,
-                    scene.walker_yaw_rad,
-                    scene.walker_extent,
-                )
+                touching = _touching_ego(scene, scene.walker_xy, scene.walker_yaw_rad, scene.walker_extent)
                 assert touching[0] == (situation == Situation.PEDESTRIAN_HIT) and not touching[1:].any()
             hit = scenes[Situation.PEDESTRIAN_HIT]  # in front of the ego's centre, at speed
             assert _bumper_gap_m(hit) < 0 < _bumper_gap_m(hit) + 2 * hit.ego_extent[0]

@@ -69,7 +69,7 @@ def plan_scenario_tasks(
     names: tuple[str, ...], settings: EvalSettings, traffic_given: bool
 ) -> tuple[list[EpisodeTask], dict[str, dict[str, list[dict[str, Any]]]]]:
     """Every scenario episode (preset, map, density, seed, repeat) and, per preset and map, its spots
-    used ({index, start, goal, length_m}); UserError for a map that cannot host a preset."""
+    used ({index, start, goal}); UserError for a map that cannot host a preset."""
     from vlmrl.maps import load_map
     from vlmrl.scenarios.registry import get_scenario
 

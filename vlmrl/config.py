@@ -215,6 +215,11 @@ class SacConfig(Section):
     gradient_steps: int = Field(64, ge=1, description="gradient steps per update phase")
     tau: float = Field(0.02, gt=0, le=1)
     ent_coef: float | AutoEntropy = Field("auto", description="a value >= 0, or auto[_initial], learned")
+    ent_coef_learning_rate: float | None = Field(
+        None,
+        gt=0,
+        description="constant learning rate of a learned ent_coef; null: the actor's and critic's schedule",
+    )
     target_entropy: float = -2.0
     use_sde: bool = True
     log_std_init: float = -3.0

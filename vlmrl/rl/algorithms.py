@@ -10,7 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import torch as th
 from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.common.vec_env import VecEnv
 
 from vlmrl.config import ExperimentConfig
@@ -35,6 +37,16 @@ class LabelledSAC(SAC):
     """SAC whose replay buffer gets its rewards from a RewardLabeller."""
 
     replay_buffer: LabelledReplayBuffer
+    # The temperature's own constant learning rate; None: the actor's and critic's schedule, as SB3.
+    ent_coef_learning_rate: float | None = None
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        """SB3's schedule for every optimizer but the temperature's, when that has its own rate."""
+        optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
+        if self.ent_coef_learning_rate is not None and self.ent_coef_optimizer is not None:
+            optimizers = [opt for opt in optimizers if opt is not self.ent_coef_optimizer]
+            update_learning_rate(self.ent_coef_optimizer, self.ent_coef_learning_rate)
+        super()._update_learning_rate(optimizers)
 
     def attach_labeller(self, labeller: RewardLabeller) -> None:
         """Route stored transitions through the labeller; SAC samples only labelled rows."""
@@ -92,7 +104,7 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
     }
     if algo.name == "sac":
         sac = algo.sac
-        return sac_class(config)(
+        model = sac_class(config)(
             learning_rate=DecaySchedule(sac.learning_rate, sac.learning_rate_final, algo.lr_schedule_power),
             buffer_size=sac.buffer_size,
             learning_starts=sac.learning_starts,
@@ -108,6 +120,8 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
             sde_sample_freq=sac.sde_sample_freq,
             **common,
         )
+        model.ent_coef_learning_rate = sac.ent_coef_learning_rate
+        return model
     ppo = algo.ppo
     return LabelledPPO(
         learning_rate=DecaySchedule(ppo.learning_rate, ppo.learning_rate_final, algo.lr_schedule_power),

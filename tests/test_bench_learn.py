@@ -53,3 +53,8 @@ def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
     assert run["test"]["episodes"] == 10 and run["tested_checkpoint"] == "best"
     assert set(run["minutes_to_validation_sr"]) == {"0.5", "0.8", "0.9"}
     assert result["machine_speed"]["sac_updates_per_second"] > 0
+    # The test episodes are also the run's eval/eval.json, where `vlmrl report` looks for them.
+    document = json.loads((tmp_path / "0-chen_sac" / "eval" / "eval.json").read_text())
+    assert document["overall"]["SR"] == pytest.approx(run["test"]["SR"])
+    assert document["overall"]["episodes"] == 10
+    assert document["policy"]["checkpoint"]["which"] == "best"

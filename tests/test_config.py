@@ -74,7 +74,7 @@ def test_labeller_queue_is_refused_where_sacs_replay_buffer_would_refuse_it(buff
     assert load_config(None, [*sets, f"train.labeller_queue={longest}"]).train.labeller_queue == longest
     too_long = [*sets, f"train.labeller_queue={longest + 1}"]
     with pytest.raises(
-        UserError, match=rf"train.labeller_queue \({longest + 1}\) must be below {longest + 1}"
+        UserError, match=rf"^config [^:]+: train.labeller_queue \({longest + 1}\) must be below {longest + 1}"
     ):
         load_config(None, too_long)
     assert load_config(None, [*too_long, "algo.name=ppo"]).algo.name == "ppo"

@@ -115,3 +115,18 @@ def test_checkpoint_loads_with_sb3_and_acts_identically(pair, tmp_path):
         np.testing.assert_array_equal(mine, theirs)
     reloaded = SharedEncoderSAC.load(tmp_path / "model.zip", buffer_size=1)
     assert reloaded.actor.features_extractor is reloaded.critic.features_extractor
+
+
+def test_the_temperature_can_learn_at_its_own_rate(pair, tmp_path):
+    _, shared = pair
+    shared.lr_schedule = lambda _progress: 1e-4
+    shared.ent_coef_learning_rate = 3e-3
+    before = shared.log_ent_coef.item()
+    one_update(shared)
+    assert shared.ent_coef_optimizer.param_groups[0]["lr"] == 3e-3
+    assert shared.actor.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    assert shared.critic.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4)
+    # Adam's first step moves log(alpha) by its learning rate: the temperature's, not the schedule's.
+    assert abs(shared.log_ent_coef.item() - before) == pytest.approx(3e-3, rel=1e-3)
+    shared.save(tmp_path / "model.zip")
+    assert SharedEncoderSAC.load(tmp_path / "model.zip", buffer_size=1).ent_coef_learning_rate == 3e-3

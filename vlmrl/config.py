@@ -423,12 +423,15 @@ def validate_config(data: dict[str, Any], source: str = "config") -> ExperimentC
 def describe_validation_error(exc: ValidationError) -> str:
     """One line for the first error pydantic found: the dotted key and what was expected."""
     first = exc.errors()[0]
-    key = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    message = first["msg"].removeprefix("Value error, ")
+    if not first["loc"]:
+        return message  # a check across sections: its message names the keys
+    key = ".".join(str(part) for part in first["loc"])
     if first["type"] == "extra_forbidden":
         return f"unknown key {key!r}: remove it or check its spelling"
     got = first.get("input")
     shown = repr(got) if not isinstance(got, dict) else "a mapping"
-    return f"key {key!r}: {first['msg'].removeprefix('Value error, ').lower()} (got {shown})"
+    return f"key {key!r}: {message.lower()} (got {shown})"
 
 
 def dump_config(config: ExperimentConfig) -> str:

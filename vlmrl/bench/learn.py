@@ -146,7 +146,8 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
     """Train one config for its budget, then test its best checkpoint; the run's part of the JSON."""
     if job["pin_core"] is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {job["pin_core"]})
-    from vlmrl.eval.protocol import EvalSettings, PolicySpec, map_routes, plan_tasks, run_tasks
+    from vlmrl.eval import protocol
+    from vlmrl.eval.protocol import EvalSettings, PolicySpec
     from vlmrl.metrics import summarize_routes
     from vlmrl.rl.checkpoints import resolve_checkpoint
     from vlmrl.rl.training import VALIDATION_FILE, Trainer
@@ -166,9 +167,21 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
         pedestrians=config.env.pedestrians,
     )
     settings.check()
-    tasks = plan_tasks(settings, map_routes(settings))
+    routes = protocol.map_routes(settings)
     policy = PolicySpec("checkpoint", model_path=str(checkpoint.model_path), algo=config.algo.name)
-    test = summarize_routes(run_tasks(tasks, policy, jobs=1, progress=job["progress"]))
+    started = time.perf_counter()
+    records = protocol.run_tasks(
+        protocol.plan_tasks(settings, routes), policy, jobs=1, progress=job["progress"]
+    )
+    wall_s = time.perf_counter() - started
+    protocol.write_evaluation(  # where `vlmrl eval RUN_DIR` writes it, so that `vlmrl report` finds it
+        run_dir / "eval",
+        protocol.evaluation_document(
+            records, settings, routes, policy, checkpoint.describe(), config.model_dump(mode="json")
+        ),
+        protocol.timing_document(records, wall_s, jobs=1),
+    )
+    test = summarize_routes(records)
     return {
         "config": config.name,
         "overrides": job["sets"],

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -24,8 +23,6 @@ from vlmrl.scenarios import ALL, SCENARIO_NAMES, scenario_names
 POLICIES = ("autopilot", "random")
 DENSITIES = tuple(TRAFFIC_DENSITIES)
 ROUTE_SPLITS = ("test", "validation")
-EVAL_FILE = "eval.json"
-TIMING_FILE = "timing.json"
 DEFAULT_MAP = "grid_small"
 COLUMNS = (  # (summary key, header, format)
     ("episodes", "ep", "{:>4d}"),
@@ -139,7 +136,7 @@ def traffic_list(values: list[str]) -> tuple[str, ...]:
 def run(args: argparse.Namespace) -> int:
     """Check every input, run the episodes, print the table and write eval.json."""
     check_args(args)
-    from vlmrl.eval.protocol import EvalSettings, PolicySpec, check_jobs
+    from vlmrl.eval.protocol import EVAL_FILE, TIMING_FILE, EvalSettings, PolicySpec, check_jobs
 
     scenarios = scenario_names(args.scenarios) if args.scenarios is not None else None
     traffic = traffic_list(args.traffic) if args.traffic is not None else DENSITIES
@@ -191,7 +188,15 @@ def run(args: argparse.Namespace) -> int:
     out = args.out
     check_output_dir(out, "--out", writes=(EVAL_FILE, TIMING_FILE), force=args.force)
 
-    from vlmrl.eval.protocol import check_policy, evaluation_document, map_routes, plan_tasks, run_tasks
+    from vlmrl.eval.protocol import (
+        check_policy,
+        evaluation_document,
+        map_routes,
+        plan_tasks,
+        run_tasks,
+        timing_document,
+        write_evaluation,
+    )
     from vlmrl.worlds import check_world
 
     check_world(world, carla)
@@ -216,15 +221,8 @@ def run(args: argparse.Namespace) -> int:
         from vlmrl.eval.scenarios import scenario_document
 
         document = scenario_document(records, settings, spots, policy, described, config)
-    timing = {
-        "wall_s": round(wall_s, 3),
-        "episodes": len(records),
-        "episodes_per_s": round(len(records) / wall_s, 4) if wall_s > 0 else None,
-        "env_steps": sum(r.steps for r in records),
-        "env_steps_per_s": round(sum(r.steps for r in records) / wall_s, 1) if wall_s > 0 else None,
-        "jobs": args.jobs,
-    }
-    write_outputs(out, document, timing)
+    timing = timing_document(records, wall_s, args.jobs)
+    write_evaluation(out, document, timing)
     if args.json:
         print(json.dumps({"eval_json": str(out / EVAL_FILE), **pick(document), "timing": timing}))
     else:
@@ -249,15 +247,6 @@ def pick(document: dict) -> dict:
     if "scenarios" in document:
         picked["scenarios"] = document["scenarios"]["summary"]
     return picked
-
-
-def write_outputs(out: Path, document: dict, timing: dict) -> None:
-    """eval.json (replaced atomically) and timing.json, sorted keys for byte-stable files."""
-    out.mkdir(parents=True, exist_ok=True)
-    for name, content in ((EVAL_FILE, document), (TIMING_FILE, timing)):
-        staging = out / f".{name}.tmp"
-        staging.write_text(json.dumps(content, indent=1, sort_keys=True, allow_nan=False) + "\n")
-        os.replace(staging, out / name)
 
 
 def print_table(

@@ -25,14 +25,17 @@ map and density, and what produced them; nothing in it depends on the clock or t
 
 from __future__ import annotations
 
+import json
 import math
 import multiprocessing
+import os
 import platform
 import signal
 import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from importlib import metadata
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -59,6 +62,8 @@ from vlmrl.metrics import (
 )
 
 DOCUMENT_FORMAT = "vlmrl-eval/1"
+EVAL_FILE = "eval.json"
+TIMING_FILE = "timing.json"
 DENSITIES = tuple(TRAFFIC_DENSITIES)
 POLICIES = ("autopilot", "random", "checkpoint")
 # Leaderboard infractions the embedded simulator cannot produce (no stop signs), and those a setting leaves
@@ -496,6 +501,28 @@ def evaluation_document(
         "versions": package_versions(),
     }
     return json_ready(document)
+
+
+def timing_document(records: list[RouteEpisode], wall_s: float, jobs: int) -> dict[str, Any]:
+    """timing.json's content: how long the episodes took (machine-dependent, so kept out of eval.json)."""
+    steps = sum(r.steps for r in records)
+    return {
+        "wall_s": round(wall_s, 3),
+        "episodes": len(records),
+        "episodes_per_s": round(len(records) / wall_s, 4) if wall_s > 0 else None,
+        "env_steps": steps,
+        "env_steps_per_s": round(steps / wall_s, 1) if wall_s > 0 else None,
+        "jobs": jobs,
+    }
+
+
+def write_evaluation(out: Path, document: dict[str, Any], timing: dict[str, Any]) -> None:
+    """eval.json and timing.json into `out`, each replaced atomically, sorted keys for byte-stable files."""
+    out.mkdir(parents=True, exist_ok=True)
+    for name, content in ((EVAL_FILE, document), (TIMING_FILE, timing)):
+        staging = out / f".{name}.tmp"
+        staging.write_text(json.dumps(content, indent=1, sort_keys=True, allow_nan=False) + "\n")
+        os.replace(staging, out / name)
 
 
 def package_versions() -> dict[str, str | None]:

@@ -112,6 +112,12 @@ class EnvConfig(Section):
     pedestrians: int = Field(
         0, ge=0, le=MAX_PEDESTRIANS, description="walkers on the sidewalks (0: none, as in the paper)"
     )
+    stall_time_s: float = Field(
+        90.0,
+        gt=0,
+        description="a training episode ends STALLED after this long below 1 km/h (the paper's 90 s); "
+        "validation and evaluation always use 90 s",
+    )
 
 
 class CarlaConfig(Section):

@@ -45,6 +45,7 @@ def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int 
         world=config.env.world,
         traffic_lights=config.env.traffic_lights,
         pedestrians=config.env.pedestrians,
+        stall_time_s=config.env.stall_time_s,
         seed=seed,
         world_kwargs=world_kwargs,
         disable_env_checker=True,

@@ -1,5 +1,6 @@
 """Hardware profiles: `gpu` keeps a method's file as written (the paper's settings); `cpu` sizes the
-update work for two CPU cores without changing the method (reward, observation, network, algorithm).
+update work, and how long a training episode may stand still, for two CPU cores and a budget of minutes,
+without changing the method (reward, observation, network, algorithm) or the evaluation.
 
 The CPU profile's values were chosen by measuring env steps per second and learning per wall-clock
 minute on 2 cores (docs/results/README.md). The changes are recorded in the run's saved config under
@@ -33,6 +34,12 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
         # 5-10x more env steps to fall from SB3's initial 1.0 (measured with 6 per 64: 0.99 -> 0.89 over 15k
         # steps at lr 1e-4, the policy staying near-random); it is still learned towards the same target.
         "algo.sac.ent_coef": "auto_0.1",
+        # A training episode that stands still ends after 30 s instead of the paper's 90 s (validation and
+        # evaluation keep 90 s): 23-31 % of VLM-RL's env steps in 25-minute runs were the last 90 s of
+        # stalled episodes. 30 s is above the longest stop of the autopilot in 800 s of regular traffic
+        # (27.9 s). Three VLM-RL seeds, 25 CPU-minutes each (docs/results): test SR 0.80 / 0.00 / 0.77 ->
+        # 0.93 / 0.10 / 0.90, collision rate 0.20 / 0.00 / 0.23 -> 0.07 / 0.07 / 0.10.
+        "env.stall_time_s": 30.0,
     },
     "ppo": {
         "algo.autocast_bf16": True,

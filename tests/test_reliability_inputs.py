@@ -169,6 +169,9 @@ BAD_VALUES = [
     (["train", "--set", "reward.params.negative_goal=' '", "--run-dir", "WORK/run"], "must not be empty"),
     (["train", "--set", "train.device=gpu", "--run-dir", "WORK/run"], "must be auto, cpu"),
     (["train", "--set", "algo.sac.ent_coef=-0.1", "--run-dir", "WORK/run"], "algo.sac.ent_coef"),
+    (["train", "--set", "algo.sac.ent_coef_learning_rate=0", "--run-dir", "WORK/run"], "greater than 0"),
+    (["train", "--set", "env.stall_time_s=0.01", "--run-dir", "WORK/run"], "env.stall_time_s"),
+    (["train", "--set", "env.stall_time_s=inf", "--run-dir", "WORK/run"], "finite number"),
     (["train", "--set", "algo.cnn_channels=[8,16]", "--run-dir", "WORK/run"], "algo.cnn_channels"),
     (
         ["train", "--set", "train.labeller_queue=100000", "--run-dir", "WORK/run"],

@@ -114,7 +114,7 @@ class EnvConfig(Section):
     )
     stall_time_s: float = Field(
         90.0,
-        gt=0,
+        ge=1.0,  # shorter would end a training episode within a step or two of every stop
         description="a training episode ends STALLED after this long below 1 km/h (the paper's 90 s); "
         "validation and evaluation always use 90 s",
     )

@@ -60,6 +60,8 @@ def test_descriptions_name_parameters_instead_of_writing_their_default_values():
         ("vlm_rl", {"theta_min": 0.01}, "theta_min (0.01) must be below theta_max"),
         ("chen", {"max_speed_ms": -1}, "param 'max_speed_ms'"),
         ("lord", {"target_prompt": "x"}, "unknown param 'target_prompt'"),
+        ("vlm_rl", {"terminal_penalty": float("nan")}, "param 'terminal_penalty': input should be a finite"),
+        ("chen", {"collision_weight": float("inf")}, "param 'collision_weight': input should be a finite"),
     ],
 )
 def test_bad_method_or_param_is_a_one_line_user_error(name, params, message):

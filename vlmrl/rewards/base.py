@@ -19,9 +19,9 @@ from vlmrl.core.state import DrivingState
 
 
 class RewardParams(BaseModel):
-    """Base of every method's parameters: unknown names are errors, values are typed and checked."""
+    """Base of every method's parameters: unknown names are errors, values are typed, checked and finite."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class RewardMethod(ABC):

@@ -18,9 +18,11 @@ import yaml
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from vlmrl.cli import main
-from vlmrl.rl.profiles import CPU_CHANGES
+from vlmrl.rl.profiles import CPU_CHANGES, NATIVE_BF16_CHANGES
 from vlmrl.rl.training import resolve_config
+from vlmrl.vlm import torch_encoder
 from vlmrl.vlm.open_clip_backend import TINY_TEST_ARCH, OpenClipEncoder
+from vlmrl.vlm.torch_encoder import cpu_supports_bf16
 
 SMALL_SAC = [
     "algo.sac.learning_starts=100",
@@ -116,14 +118,26 @@ def test_ppo_run_writes_checkpoints_and_logs(tmp_path, tiny_model):
 
 def test_cpu_profile_changes_are_applied_and_recorded():
     cpu = resolve_config("vlm_rl", profile="cpu")
-    assert cpu.profile.name == "cpu" and cpu.profile.changes == CPU_CHANGES["sac"]
+    bf16 = NATIVE_BF16_CHANGES if cpu_supports_bf16() else {}
+    assert cpu.profile.name == "cpu" and cpu.profile.changes == {**bf16, **CPU_CHANGES["sac"]}
     assert cpu.algo.sac.gradient_steps == CPU_CHANGES["sac"]["algo.sac.gradient_steps"]
     assert cpu.algo.sac.shared_encoder and not resolve_config("vlm_rl", profile="gpu").algo.sac.shared_encoder
     gpu = resolve_config("vlm_rl", profile="gpu")
     assert gpu.profile.changes == {} and gpu.algo.sac.gradient_steps == 64 and gpu.algo.sac.batch_size == 256
     mine = resolve_config("vlm_rl", ["algo.sac.batch_size=32"], profile="cpu")
     assert mine.algo.sac.batch_size == 32 and "algo.sac.batch_size" not in mine.profile.changes
-    assert resolve_config("vlm_rl_ppo", profile="cpu").profile.changes == CPU_CHANGES["ppo"]
+    assert resolve_config("vlm_rl_ppo", profile="cpu").profile.changes == {**bf16, **CPU_CHANGES["ppo"]}
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_cpu_profile_uses_bf16_only_where_the_cpu_has_it(monkeypatch, native):
+    """Emulated bf16 made a SAC gradient step 14x slower on an AVX2-only CPU: the profile leaves it off there."""
+    monkeypatch.setattr(torch_encoder, "cpu_supports_bf16", lambda: native)
+    for config in ("vlm_rl", "vlm_rl_ppo"):
+        resolved = resolve_config(config, profile="cpu")
+        assert resolved.algo.autocast_bf16 is native
+        assert ("algo.autocast_bf16" in resolved.profile.changes) is native
+    assert resolve_config("vlm_rl", ["algo.autocast_bf16=true"], profile="cpu").algo.autocast_bf16
 
 
 @pytest.mark.parametrize(

@@ -14,7 +14,6 @@ import json
 import os
 import socket
 import threading
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +21,7 @@ from typing import Any
 from vlmrl.config import load_config
 from vlmrl.core.errors import UserError
 from vlmrl.experiment.plan import LOGS_DIR, Budget, RunSpec
-from vlmrl.rl.checkpoints import CONFIG_FILE, last_model, limit_reached, saved_minutes
+from vlmrl.rl.checkpoints import CONFIG_FILE, last_model, limit_reached, model_steps, saved_minutes
 
 EVAL_SUMMARY_KEYS = ("episodes", "SR", "RC", "CR", "CS", "AS", "TD", "DS")
 
@@ -99,11 +98,10 @@ def write_json(path: Path, data: Any) -> None:
 
 
 def saved_steps(model_zip: Path) -> int | None:
-    """`num_timesteps` of an SB3 checkpoint (read from its `data` entry; None if unreadable)."""
+    """`num_timesteps` of an SB3 checkpoint; None while it is unreadable (being written, or damaged)."""
     try:
-        with zipfile.ZipFile(model_zip) as archive:
-            return int(json.loads(archive.read("data"))["num_timesteps"])
-    except (OSError, ValueError, KeyError, zipfile.BadZipFile):
+        return model_steps(model_zip)
+    except UserError:
         return None
 
 

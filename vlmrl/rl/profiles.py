@@ -17,7 +17,6 @@ PROFILES = ("cpu", "gpu")
 
 CPU_CHANGES: dict[str, dict[str, Any]] = {
     "sac": {
-        "algo.autocast_bf16": True,
         "algo.sac.batch_size": 64,
         # One BEV encoder per gradient step instead of SB3's three (vlmrl.rl.shared_encoder): 53 ms per
         # update against 119 ms, so twice the updates fit in the same time. Measured side by side for 40
@@ -41,10 +40,13 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
         # 0.93 / 0.10 / 0.90, collision rate 0.20 / 0.00 / 0.23 -> 0.07 / 0.07 / 0.10.
         "env.stall_time_s": 30.0,
     },
-    "ppo": {
-        "algo.autocast_bf16": True,
-    },
+    "ppo": {},
 }
+
+# Only on CPUs with native bf16 matrix instructions (AVX512-BF16 or AMX): on such a CPU the BEV CNN's
+# batch-64 forward, backward and Adam step took 25 ms under bf16 autocast against 30 ms in fp32; on an
+# AVX2-only CPU (AMD EPYC), where bf16 is emulated, one SB3 SAC gradient step took 5,844 ms against 427 ms.
+NATIVE_BF16_CHANGES: dict[str, Any] = {"algo.autocast_bf16": True}
 
 
 def default_profile() -> str:
@@ -55,7 +57,11 @@ def default_profile() -> str:
 
 
 def profile_changes(profile: str, algo_name: str) -> dict[str, Any]:
-    """The dotted-key overrides a profile applies to a config of algorithm `algo_name`."""
+    """The dotted-key overrides a profile applies to a config of algorithm `algo_name` on this machine."""
     if profile not in PROFILES:
         raise UserError(f"unknown profile {profile!r}: use one of {', '.join(PROFILES)}")
-    return dict(CPU_CHANGES[algo_name]) if profile == "cpu" else {}
+    if profile == "gpu":
+        return {}
+    from vlmrl.vlm.torch_encoder import cpu_supports_bf16
+
+    return {**(NATIVE_BF16_CHANGES if cpu_supports_bf16() else {}), **CPU_CHANGES[algo_name]}

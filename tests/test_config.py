@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import os
+
 import pytest
 
 from vlmrl.cli import main
 from vlmrl.config import apply_override, dump_config, load_config, validate_config
 from vlmrl.core.errors import UserError
+from vlmrl.vlm.torch_encoder import cpu_supports_bf16
 
 
 def write(tmp_path, text: str):
@@ -112,3 +116,8 @@ def test_doctor_runs_and_exits_0(capsys):
     assert main(["doctor", "--port", "1"]) == 0
     out = capsys.readouterr().out
     assert "torch" in out and "CARLA server" in out and "not reachable" in out
+    native = cpu_supports_bf16()
+    assert ("native bf16: the cpu profile trains under bf16" if native else "trains in fp32") in out
+    assert main(["doctor", "--port", "1", "--json"]) == 0
+    cpu = json.loads(capsys.readouterr().out)["cpu"]
+    assert cpu["native_bf16"] is native and cpu["cores"] == os.cpu_count() and cpu["capability"]

@@ -61,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
     report: dict[str, Any] = {
         "versions": {name: _version(name) for name in DISTRIBUTIONS},
         "accelerator": _accelerator(),
+        "cpu": _cpu(),
         "vlm_weights": local_vlm_weights(),
         "carla_server": servers[0],
         "carla_servers": servers,
@@ -72,6 +73,15 @@ def run(args: argparse.Namespace) -> int:
     for name, version in report["versions"].items():
         print(f"  {name:<18} {version or 'not installed'}")
     print(f"  accelerator        {report['accelerator']}")
+    cpu = report["cpu"]
+    print(
+        f"  CPU                {cpu['cores']} cores, {cpu['capability']}, "
+        + (
+            "native bf16: the cpu profile trains under bf16 autocast"
+            if cpu["native_bf16"]
+            else "no native bf16: the cpu profile trains in fp32"
+        )
+    )
     weights = report["vlm_weights"]
     print(
         f"  VLM weights        {len(weights)} found locally"
@@ -94,6 +104,19 @@ def _version(distribution: str) -> str | None:
         return importlib.metadata.version(distribution)
     except importlib.metadata.PackageNotFoundError:
         return None
+
+
+def _cpu() -> dict[str, Any]:
+    """Core count, torch's vector capability and whether bf16 is native here (the cpu profile's choice)."""
+    import torch
+
+    from vlmrl.vlm.torch_encoder import cpu_supports_bf16
+
+    return {
+        "cores": os.cpu_count(),
+        "capability": torch.backends.cpu.get_cpu_capability(),
+        "native_bf16": cpu_supports_bf16(),
+    }
 
 
 def _accelerator() -> str:

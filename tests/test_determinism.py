@@ -1,8 +1,11 @@
 """Same seeds, same episodes and rewards: a recorded trace of the autopilot and a random policy replayed.
 
 The trace (tests/data/determinism.npz) was recorded before the architecture renovation; any refactor that
-changes what the simulator, the env or the rewards compute shows up here as a mismatch. Re-record only for
-an intended change of behaviour: `python tests/test_determinism.py --record`.
+changes what the simulator, the env or the rewards compute shows up here as a mismatch. The VLM's scores
+(and the VLM-RL reward) depend on the encoder's precision, bf16 on CPUs with native bf16 and fp32 elsewhere,
+so they are kept once per precision (`KEY@bf16`, `KEY@fp32`). Re-record only for an intended change of
+behaviour: `python tests/test_determinism.py --record` (it replaces this machine's precision's VLM arrays
+and keeps the other's).
 """
 
 from __future__ import annotations
@@ -18,6 +21,14 @@ GOLDEN = Path(__file__).parent / "data" / "determinism.npz"
 SHARED_TOWN02 = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "carla" / "Town02.xodr"
 STEPS = 300
 CASES = [(town, policy) for town in ("grid_small", "Town02") for policy in ("autopilot", "random")]
+VLM_KEYS = ("vlm_rl_score", "vlm_rl_reward")  # computed by the encoder at its precision on this machine
+
+
+def _golden_key(town: str, policy: str, key: str) -> str:
+    from vlmrl.vlm.torch_encoder import cpu_supports_bf16
+
+    precision = "bf16" if cpu_supports_bf16() else "fp32"
+    return f"{town}/{policy}/{key}" + (f"@{precision}" if key in VLM_KEYS else "")
 
 
 def _map_source(town: str) -> str:
@@ -87,7 +98,7 @@ def test_same_seed_same_episodes_and_rewards(golden, town: str, policy: str) -> 
         pytest.skip(f"{SHARED_TOWN02} not present (CARLA's towns are not shipped with vlmrl)")
     trace = record(town, policy)
     for key, value in trace.items():
-        expected = golden[f"{town}/{policy}/{key}"]
+        expected = golden[_golden_key(town, policy, key)]
         if value.dtype.kind in "fc":
             np.testing.assert_allclose(value, expected, rtol=0, atol=1e-9, err_msg=f"{town}/{policy}/{key}")
         else:
@@ -95,6 +106,7 @@ def test_same_seed_same_episodes_and_rewards(golden, town: str, policy: str) -> 
 
 
 if __name__ == "__main__" and sys.argv[1:] == ["--record"]:
-    arrays = {f"{t}/{p}/{k}": v for t, p in CASES for k, v in record(t, p).items()}
+    arrays = dict(np.load(GOLDEN)) if GOLDEN.is_file() else {}
+    arrays.update({_golden_key(t, p, k): v for t, p in CASES for k, v in record(t, p).items()})
     np.savez_compressed(GOLDEN, **arrays)
     print(f"wrote {GOLDEN} ({len(arrays)} arrays)")

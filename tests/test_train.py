@@ -70,17 +70,18 @@ def log_rows(run_dir: Path) -> list[dict[str, str]]:
 def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny_model, capsys):
     run_dir = tmp_path / "sac"
     sets = [f"vlm.model={tiny_model}", *SMALL_SAC]
-    assert train("vlm_rl", run_dir, 300, sets) == 0
+    # 400 steps end on a periodic log row (log_every 50, train_freq 16): the end of training adds none.
+    assert train("vlm_rl", run_dir, 400, sets) == 0
     last_line = capsys.readouterr().err.strip().splitlines()[-1]
-    assert last_line.startswith("vlmrl train: finished at step 3") and "episode" in last_line
+    assert last_line.startswith("vlmrl train: finished at step 400") and "episode" in last_line
     saved = yaml.safe_load((run_dir / "config.yaml").read_text())
-    assert saved["vlm"]["model"] == str(tiny_model) and saved["train"]["total_steps"] == 300
+    assert saved["vlm"]["model"] == str(tiny_model) and saved["train"]["total_steps"] == 400
     assert saved["profile"]["name"] in ("cpu", "gpu")
     assert (run_dir / "checkpoints" / "model_150_steps.zip").is_file()
     assert (run_dir / "checkpoints" / "model_300_steps.zip").is_file()
     assert any(p.name.startswith("events.out.tfevents") for p in run_dir.iterdir())
     first_steps = saved_timesteps(run_dir / "last" / "model.zip")
-    assert first_steps >= 300
+    assert first_steps == 400
     buffer = json.loads((run_dir / "last" / "replay_buffer" / "buffer.json").read_text())
     assert buffer["rows_added"] == first_steps
     rows = log_rows(run_dir)
@@ -95,11 +96,12 @@ def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny
     ):
         assert key in rows[-1]
     assert "train/critic_loss" in rows[-1] and rows[-1]["train/critic_loss"] != ""
+    assert [int(float(row["time/total_timesteps"])) for row in rows] == [50 * k for k in range(1, 9)]
     first_rows = len(rows)
 
-    assert main(["train", "--run-dir", str(run_dir), "--resume", "--steps", "450", "--no-progress"]) == 0
+    assert main(["train", "--run-dir", str(run_dir), "--resume", "--steps", "550", "--no-progress"]) == 0
     resumed_steps = saved_timesteps(run_dir / "last" / "model.zip")
-    assert resumed_steps >= 450
+    assert resumed_steps >= 550
     buffer = json.loads((run_dir / "last" / "replay_buffer" / "buffer.json").read_text())
     assert buffer["rows_added"] == resumed_steps  # the saved buffer was continued, not refilled from 0
     rows = log_rows(run_dir)

@@ -127,6 +127,7 @@ class TrainingCallback(BaseCallback):
         self.bar = None
         self._rates: deque[tuple[float, int]] = deque()
         self._last_draw = 0.0
+        self._logged_step: int | None = None  # the env step of the last row written
 
     def _on_training_start(self) -> None:
         self.start_step = self.num_timesteps
@@ -294,7 +295,11 @@ class TrainingCallback(BaseCallback):
         )
 
     def write_log_row(self) -> None:
-        """Record one row of metrics, rates and labeller counters to CSV and TensorBoard."""
+        """Record one row of metrics, rates and labeller counters to CSV and TensorBoard, once per env step
+        (a run stopped right after a periodic row would otherwise log that step twice)."""
+        if self.num_timesteps == self._logged_step:
+            return
+        self._logged_step = self.num_timesteps
         record = self.logger.record
         for key, value in self.tracker.metrics().items():
             record(f"metrics/{key}", value)

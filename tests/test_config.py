@@ -121,3 +121,4 @@ def test_doctor_runs_and_exits_0(capsys):
     assert main(["doctor", "--port", "1", "--json"]) == 0
     cpu = json.loads(capsys.readouterr().out)["cpu"]
     assert cpu["native_bf16"] is native and cpu["cores"] == os.cpu_count() and cpu["capability"]
+    assert cpu["profile_bf16"] is native

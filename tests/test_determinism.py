@@ -21,14 +21,6 @@ GOLDEN = Path(__file__).parent / "data" / "determinism.npz"
 SHARED_TOWN02 = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "carla" / "Town02.xodr"
 STEPS = 300
 CASES = [(town, policy) for town in ("grid_small", "Town02") for policy in ("autopilot", "random")]
-VLM_KEYS = ("vlm_rl_score", "vlm_rl_reward")  # computed by the encoder at its precision on this machine
-
-
-def _golden_key(town: str, policy: str, key: str) -> str:
-    from vlmrl.vlm.torch_encoder import cpu_supports_bf16
-
-    precision = "bf16" if cpu_supports_bf16() else "fp32"
-    return f"{town}/{policy}/{key}" + (f"@{precision}" if key in VLM_KEYS else "")
 
 
 def _map_source(town: str) -> str:
@@ -36,7 +28,8 @@ def _map_source(town: str) -> str:
 
 
 def record(town: str, policy: str) -> dict[str, np.ndarray]:
-    """STEPS env steps on `town` with regular traffic, seed 7; ego, actors, observations and both rewards."""
+    """STEPS env steps on `town` with regular traffic, seed 7; ego, actors, observations and both rewards
+    (the VLM's arrays named with the precision the encoder computed them in)."""
     import gymnasium
     import torch
 
@@ -75,14 +68,15 @@ def record(town: str, policy: str) -> dict[str, np.ndarray]:
         score = vlm_rl.score(encoder.encode_images(np.stack(frames)), vlm_rl.embed_prompts(encoder))
     finally:
         torch.set_num_threads(threads)
+    precision = "bf16" if encoder.image_precision == torch.bfloat16 else "fp32"
     return {
         "ego": np.asarray(ego),
         "actors": np.asarray(actors),
         "bev_sha": np.frombuffer(b"".join(digests), dtype=np.uint64),
         "obs_vectors": np.asarray(vectors),
         "ends": np.asarray(ends),
-        "vlm_rl_score": score,
-        "vlm_rl_reward": vlm_rl.reward(score, batch),
+        f"vlm_rl_score@{precision}": score,
+        f"vlm_rl_reward@{precision}": vlm_rl.reward(score, batch),
         "chen_reward": chen.reward(None, batch),
     }
 
@@ -98,7 +92,7 @@ def test_same_seed_same_episodes_and_rewards(golden, town: str, policy: str) -> 
         pytest.skip(f"{SHARED_TOWN02} not present (CARLA's towns are not shipped with vlmrl)")
     trace = record(town, policy)
     for key, value in trace.items():
-        expected = golden[_golden_key(town, policy, key)]
+        expected = golden[f"{town}/{policy}/{key}"]
         if value.dtype.kind in "fc":
             np.testing.assert_allclose(value, expected, rtol=0, atol=1e-9, err_msg=f"{town}/{policy}/{key}")
         else:
@@ -107,6 +101,6 @@ def test_same_seed_same_episodes_and_rewards(golden, town: str, policy: str) -> 
 
 if __name__ == "__main__" and sys.argv[1:] == ["--record"]:
     arrays = dict(np.load(GOLDEN)) if GOLDEN.is_file() else {}
-    arrays.update({_golden_key(t, p, k): v for t, p in CASES for k, v in record(t, p).items()})
+    arrays.update({f"{t}/{p}/{k}": v for t, p in CASES for k, v in record(t, p).items()})
     np.savez_compressed(GOLDEN, **arrays)
     print(f"wrote {GOLDEN} ({len(arrays)} arrays)")

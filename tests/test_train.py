@@ -22,7 +22,6 @@ from vlmrl.rl.profiles import CPU_CHANGES, NATIVE_BF16_CHANGES
 from vlmrl.rl.training import resolve_config
 from vlmrl.vlm import torch_encoder
 from vlmrl.vlm.open_clip_backend import TINY_TEST_ARCH, OpenClipEncoder
-from vlmrl.vlm.torch_encoder import cpu_supports_bf16
 
 SMALL_SAC = [
     "algo.sac.learning_starts=100",
@@ -120,7 +119,7 @@ def test_ppo_run_writes_checkpoints_and_logs(tmp_path, tiny_model):
 
 def test_cpu_profile_changes_are_applied_and_recorded():
     cpu = resolve_config("vlm_rl", profile="cpu")
-    bf16 = NATIVE_BF16_CHANGES if cpu_supports_bf16() else {}
+    bf16 = NATIVE_BF16_CHANGES if torch_encoder.cpu_supports_bf16() else {}
     assert cpu.profile.name == "cpu" and cpu.profile.changes == {**bf16, **CPU_CHANGES["sac"]}
     assert cpu.algo.sac.gradient_steps == CPU_CHANGES["sac"]["algo.sac.gradient_steps"]
     assert cpu.algo.sac.shared_encoder and not resolve_config("vlm_rl", profile="gpu").algo.sac.shared_encoder

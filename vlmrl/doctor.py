@@ -76,10 +76,11 @@ def run(args: argparse.Namespace) -> int:
     cpu = report["cpu"]
     print(
         f"  CPU                {cpu['cores']} cores, {cpu['capability']}, "
+        + ("native bf16" if cpu["native_bf16"] else "no native bf16")
         + (
-            "native bf16: the cpu profile trains under bf16 autocast"
-            if cpu["native_bf16"]
-            else "no native bf16: the cpu profile trains in fp32"
+            ": the cpu profile trains under bf16 autocast"
+            if cpu["profile_bf16"]
+            else ": the cpu profile trains in fp32"
         )
     )
     weights = report["vlm_weights"]
@@ -107,15 +108,18 @@ def _version(distribution: str) -> str | None:
 
 
 def _cpu() -> dict[str, Any]:
-    """Core count, torch's vector capability and whether bf16 is native here (the cpu profile's choice)."""
+    """Core count, torch's vector capability, whether bf16 is native here, and whether the cpu profile
+    therefore trains under bf16 autocast (asked of the profile itself)."""
     import torch
 
+    from vlmrl.rl.profiles import profile_changes
     from vlmrl.vlm.torch_encoder import cpu_supports_bf16
 
     return {
         "cores": os.cpu_count(),
         "capability": torch.backends.cpu.get_cpu_capability(),
         "native_bf16": cpu_supports_bf16(),
+        "profile_bf16": bool(profile_changes("cpu", "sac").get("algo.autocast_bf16", False)),
     }
 
 

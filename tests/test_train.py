@@ -141,6 +141,32 @@ def test_cpu_profile_uses_bf16_only_where_the_cpu_has_it(monkeypatch, native):
     assert resolve_config("vlm_rl", ["algo.autocast_bf16=true"], profile="cpu").algo.autocast_bf16
 
 
+def test_bf16_chosen_on_another_cpu_resumes_and_evaluates_in_fp32_here(monkeypatch, tmp_path, capsys):
+    """A run the cpu profile started in bf16 (on a CPU that has it) resumes in fp32 on one that would
+    emulate bf16, saying so; its checkpoints load for evaluation in fp32 there too."""
+    from vlmrl.rl.checkpoints import load_policy_model
+    from vlmrl.rl.extractor import BevStateExtractor
+
+    def extractors_bf16(model) -> set[bool]:
+        return {m.autocast_bf16 for m in model.policy.modules() if isinstance(m, BevStateExtractor)}
+
+    run_dir = tmp_path / "bf16"
+    monkeypatch.setattr(torch_encoder, "cpu_supports_bf16", lambda: True)
+    assert train("chen_sac", run_dir, 160, SMALL_SAC, "--profile", "cpu") == 0
+    assert extractors_bf16(load_policy_model(run_dir / "last" / "model.zip", "sac")) == {True}
+    capsys.readouterr()
+
+    monkeypatch.setattr(torch_encoder, "cpu_supports_bf16", lambda: False)
+    assert extractors_bf16(load_policy_model(run_dir / "last" / "model.zip", "sac")) == {False}
+    assert main(["train", "--run-dir", str(run_dir), "--resume", "--steps", "200", "--no-progress"]) == 0
+    assert "no native bf16" in capsys.readouterr().err
+    saved = yaml.safe_load((run_dir / "config.yaml").read_text())
+    assert saved["algo"]["autocast_bf16"] is False and "algo.autocast_bf16" not in saved["profile"]["changes"]
+    data, _, _ = load_from_zip_file(run_dir / "last" / "model.zip")
+    assert data["policy_kwargs"]["features_extractor_kwargs"]["autocast_bf16"] is False
+    assert saved_timesteps(run_dir / "last" / "model.zip") >= 200
+
+
 @pytest.mark.parametrize(
     ("argv", "expected"),
     [

@@ -51,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
         if value is not None and value < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
     from vlmrl.rl.checkpoints import check_resume, last_model
+    from vlmrl.rl.profiles import refit_to_this_machine
     from vlmrl.rl.training import Trainer, check_run_dir, default_run_dir, resolve_config
 
     resume = None
@@ -74,6 +75,9 @@ def run(args: argparse.Namespace) -> int:
             )
         resume = check_resume(args.run_dir, args.steps)
         config = resume.config
+        note = refit_to_this_machine(config)
+        if note:
+            print(f"vlmrl train: {note}", file=sys.stderr)
         run_dir = args.run_dir
     else:
         config = resolve_config(

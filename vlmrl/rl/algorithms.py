@@ -17,7 +17,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from vlmrl.config import ExperimentConfig
 from vlmrl.rl.buffers import LabelledReplayBuffer, LabelledRolloutBuffer
-from vlmrl.rl.extractor import BevStateExtractor
+from vlmrl.rl.extractor import BevStateExtractor, set_autocast_bf16
 from vlmrl.rl.labeller import RewardLabeller
 
 
@@ -148,6 +148,9 @@ def sac_class(config: ExperimentConfig) -> type[LabelledSAC]:
 
 
 def load_model(config: ExperimentConfig, path: str, env: VecEnv, device: str) -> LabelledSAC | LabelledPPO:
-    """A saved model, bound to `env`."""
+    """A saved model, bound to `env`, its extractor's precision as the config says (see
+    `profiles.refit_to_this_machine`)."""
     cls = sac_class(config) if config.algo.name == "sac" else LabelledPPO
-    return cls.load(path, env=env, device=device)
+    model = cls.load(path, env=env, device=device)
+    set_autocast_bf16(model, config.algo.autocast_bf16)
+    return model

@@ -355,19 +355,29 @@ def _cannot_resume(run_dir: Path, name: str, reason: str) -> UserError:
 
 
 def load_policy_model(model_path: str | Path, algo: str, device: str = "cpu") -> Any:
-    """The SB3 model (`algo`: sac or ppo, the run's algo.name), without its replay or rollout storage."""
+    """The SB3 model (`algo`: sac or ppo, the run's algo.name), without its replay or rollout storage; on a
+    CPU that would emulate bf16 its extractor runs in fp32 (a batch-1 forward took 33 ms in emulated bf16
+    against 4 ms on an AVX2 CPU; the weights are fp32 either way)."""
     from stable_baselines3 import PPO, SAC
 
+    from vlmrl.rl.extractor import set_autocast_bf16
+    from vlmrl.vlm.torch_encoder import cpu_supports_bf16
+
     try:
-        if algo == "sac":
-            return SAC.load(model_path, device=device, buffer_size=1)
-        return PPO.load(model_path, device=device, n_steps=1)
+        model = (
+            SAC.load(model_path, device=device, buffer_size=1)
+            if algo == "sac"
+            else PPO.load(model_path, device=device, n_steps=1)
+        )
     except Exception as exc:  # SB3 raises anything from zip, pickle, torch or the policy's constructor
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise UserError(
             f"checkpoint {model_path} could not be loaded as {algo.upper()} "
             f"(the run's algo.name): {type(exc).__name__}: {reason}"
         ) from None
+    if model.device.type == "cpu" and not cpu_supports_bf16():
+        set_autocast_bf16(model, False)
+    return model
 
 
 def describe_space(space: Any) -> str:

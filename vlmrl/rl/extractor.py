@@ -66,3 +66,14 @@ class BevStateExtractor(BaseFeaturesExtractor):
         state = self.state_mlp(observations["state"].flatten(1))
         waypoints = self.waypoint_mlp(observations["waypoints"].flatten(1) / WAYPOINT_SCALE_M)
         return torch.cat([image.float(), state, waypoints], dim=1)
+
+
+def set_autocast_bf16(model, enabled: bool) -> None:
+    """Run an SB3 model's BEV extractors under bf16 autocast or not, and record it for the model's next save
+    (SB3's `load` restores the setting the model was saved with, whatever the machine)."""
+    kwargs = model.policy_kwargs.get("features_extractor_kwargs")
+    if kwargs is not None and "autocast_bf16" in kwargs:
+        kwargs["autocast_bf16"] = enabled
+    for module in model.policy.modules():
+        if isinstance(module, BevStateExtractor):
+            module.autocast_bf16 = enabled

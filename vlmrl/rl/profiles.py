@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from typing import Any
 
+from vlmrl.config import ExperimentConfig
 from vlmrl.core.errors import UserError
 
 PROFILES = ("cpu", "gpu")
@@ -65,3 +66,19 @@ def profile_changes(profile: str, algo_name: str) -> dict[str, Any]:
     from vlmrl.vlm.torch_encoder import cpu_supports_bf16
 
     return {**(NATIVE_BF16_CHANGES if cpu_supports_bf16() else {}), **CPU_CHANGES[algo_name]}
+
+
+def refit_to_this_machine(config: ExperimentConfig) -> str | None:
+    """A resumed run keeps its saved config, except bf16 that the cpu profile chose on a CPU with native
+    bf16: on one without it (no CUDA either) the run goes on in fp32. A note saying so, or None."""
+    from vlmrl.vlm.torch_encoder import cpu_supports_bf16
+
+    key = next(iter(NATIVE_BF16_CHANGES))
+    chosen_by_profile = config.profile.name == "cpu" and key in config.profile.changes
+    if not chosen_by_profile or default_profile() == "gpu" or cpu_supports_bf16():
+        return None
+    config.algo.autocast_bf16 = False
+    del config.profile.changes[key]
+    return (
+        "this CPU has no native bf16 (the run started on one that had it): the cpu profile resumes it in fp32"
+    )

@@ -316,7 +316,8 @@ class Trainer:
 
     def _prepare_run_dir(self) -> None:
         """A fresh start creates the folder and writes config.yaml, noting what it created; a resumed run
-        drops the log rows written past its checkpoint and rewrites config.yaml only if --steps changed it."""
+        drops the log rows written past its checkpoint and rewrites config.yaml only if --steps (or
+        `profiles.refit_to_this_machine`) changed it."""
         if self.run_dir is None:
             return
         if self.resume is None:

@@ -165,3 +165,39 @@ def test_a_checkpoint_without_lights_drives_a_scenario_whose_lights_cycle(run_di
     assert main([*argv, "--no-progress", "--json"]) == 0
     document = json.loads((out / "eval.json").read_text())
     assert document["settings"]["traffic_lights"] == "off" and document["scenarios"]
+
+
+def test_a_checkpoint_acts_every_action_repeat_steps_and_holds_its_action(run_dir):
+    """What evaluation, drive and the reward traces run: the model decides on world steps 0, 3, 6, ... and
+    its action is held in between, as `algo.action_repeat` 3 held it in training."""
+    import numpy as np
+
+    from vlmrl.rl.checkpoints import checkpoint_actor, load_policy_model
+    from vlmrl.worlds import make_env
+
+    model = load_policy_model(run_dir / "last" / "model.zip", "sac")
+    env = make_env("grid_small", "regular", seed=0)
+    obs, _ = env.reset(seed=0)
+    act = checkpoint_actor(model, 3)
+    decided, taken = [], []
+    for step in range(7):
+        if step % 3 == 0:
+            decided.append(model.predict(obs, deterministic=True)[0])
+        taken.append(act(env, obs))
+        obs = env.step(np.array([0.3 * (step % 2), 0.8], dtype=np.float32))[0]
+    env.close()
+    expected = [decided[step // 3] for step in range(7)]
+    np.testing.assert_array_equal(np.array(taken), np.array(expected))
+    assert not np.array_equal(decided[0], decided[1])  # the observations differed: a held action shows
+
+
+def test_a_run_trained_with_action_repeat_is_evaluated_with_it(tmp_path, capsys):
+    run = tmp_path / "repeat"
+    argv = ["train", "--config", "chen_sac", "--steps", "160", "--run-dir", str(run), "--no-progress"]
+    for item in [*TINY_SAC, "algo.action_repeat=2"]:
+        argv += ["--set", item]
+    assert main(argv) == 0
+    assert main(["eval", str(run), *TWO_ROUTES, "--json"]) == 0
+    document = json.loads((run / "eval" / "eval.json").read_text())
+    assert document["config"]["algo"]["action_repeat"] == 2
+    assert [r["route_index"] for r in document["records"]] == [2, 5]

@@ -23,3 +23,21 @@ def test_the_default_stall_time_is_the_papers_90_s():
     env = build_env(load_config(None, ["env.traffic=empty"]), seed=0, with_frames=False)
     assert env.unwrapped.stall_steps == 1350
     env.close()
+
+
+def test_action_repeat_holds_each_action_for_its_world_steps_and_stops_at_the_episodes_end():
+    """algo.action_repeat 4: one training step is four world steps, the last decision of an episode only as
+    many as the episode had left (a stall after 1 s = 15 steps: 4 + 4 + 4 + 3)."""
+    config = load_config(None, ["env.traffic=empty", "env.stall_time_s=1", "algo.action_repeat=4"])
+    env = build_env(config, seed=0, with_frames=False)
+    env.reset(seed=0)
+    world = env.unwrapped
+    start = world.snapshot.frame
+    frames = []
+    terminated = False
+    while not terminated:
+        terminated = env.step([0.0, -1.0])[2]
+        frames.append(world.snapshot.frame - start)
+    assert frames == [4, 8, 12, 15]
+    assert world.state.termination == Termination.STALLED
+    env.close()

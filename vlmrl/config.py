@@ -279,6 +279,13 @@ class AlgoConfig(Section):
         description="the six BEV conv layers' widths",
     )
     autocast_bf16: bool = Field(False, description="run the feature extractor under bf16 autocast")
+    action_repeat: int = Field(
+        1,
+        ge=1,
+        le=16,
+        description="world steps each action is held for, in training and evaluation alike (1: a decision "
+        "every 1/15 s, as the paper); an env step of training is one decision",
+    )
     sac: SacConfig = Field(default_factory=SacConfig)
     ppo: PpoConfig = Field(default_factory=PpoConfig)
 

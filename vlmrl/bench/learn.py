@@ -168,7 +168,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
     )
     settings.check()
     routes = protocol.map_routes(settings)
-    policy = PolicySpec("checkpoint", model_path=str(checkpoint.model_path), algo=config.algo.name)
+    policy = PolicySpec("checkpoint", str(checkpoint.model_path), config.algo.name, config.algo.action_repeat)
     started = time.perf_counter()
     records = protocol.run_tasks(
         protocol.plan_tasks(settings, routes), policy, jobs=1, progress=job["progress"]

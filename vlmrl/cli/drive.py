@@ -188,7 +188,7 @@ def run(args: argparse.Namespace) -> int:
     if args.start is not None:
         env.check_spawn_index(args.start, "start")
         env.check_spawn_index(args.goal, "goal")
-    act = policy_actor(args.policy or "autopilot", checkpoint, env)
+    actors = policy_actors(args.policy or "autopilot", checkpoint, env)
     n_episodes = args.episodes or (
         10 if args.routes == "eval" and args.start is None and args.scenario is None else 1
     )
@@ -199,6 +199,7 @@ def run(args: argparse.Namespace) -> int:
     for episode in bar:
         options = {"route": (args.start, args.goal)} if args.start is not None else None
         obs, info = env.reset(options=options)
+        act = actors()
         done = False
         while not done:
             obs, _, terminated, truncated, info = env.step(act(env, obs))
@@ -269,21 +270,23 @@ def scenario_line(outcome: dict) -> str:
     return f"{outcome['scenario']}: event={outcome['event']} {numbers}"
 
 
-def policy_actor(policy: str, checkpoint, env):
-    """action = act(env, obs): the checkpoint's deterministic action (its spaces checked against the env),
-    the autopilot's, or a uniform random one from the env's seeded action space."""
+def policy_actors(policy: str, checkpoint, env):
+    """A maker of one episode's actor, action = act(env, obs): the checkpoint's deterministic action (its
+    spaces checked against the env, held for its algo.action_repeat steps), the autopilot's, or a uniform
+    random one from the env's seeded action space."""
     if checkpoint is not None:
-        from vlmrl.rl.checkpoints import check_spaces, load_policy_model
+        from vlmrl.rl.checkpoints import check_spaces, checkpoint_actor, load_policy_model
 
-        model = load_policy_model(checkpoint.model_path, checkpoint.config.algo.name)
+        algo = checkpoint.config.algo
+        model = load_policy_model(checkpoint.model_path, algo.name)
         check_spaces(model, env, checkpoint.model_path, "the drive env")
-        return lambda env, obs: model.predict(obs, deterministic=True)[0]
+        return lambda: checkpoint_actor(model, algo.action_repeat)
     if policy == "autopilot":
         from vlmrl.envs.autopilot import Autopilot
 
         pilot = Autopilot()
-        return lambda env, obs: pilot(env)
-    return lambda env, obs: env.action_space.sample()
+        return lambda: lambda env, obs: pilot(env)
+    return lambda: lambda env, obs: env.action_space.sample()
 
 
 def caption(episode: int, env, info: dict) -> str:

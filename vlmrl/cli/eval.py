@@ -146,7 +146,8 @@ def run(args: argparse.Namespace) -> int:
         from vlmrl.rl.checkpoints import resolve_checkpoint
 
         checkpoint = resolve_checkpoint(args.target, args.checkpoint)
-        policy = PolicySpec("checkpoint", str(checkpoint.model_path), checkpoint.config.algo.name)
+        algo = checkpoint.config.algo
+        policy = PolicySpec("checkpoint", str(checkpoint.model_path), algo.name, algo.action_repeat)
         maps = tuple(args.maps or [checkpoint.config.env.map])
         world = checkpoint.config.env.world
         if scenarios is not None and world != "sim":

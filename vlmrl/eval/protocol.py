@@ -84,6 +84,7 @@ class PolicySpec:
     kind: str
     model_path: str | None = None
     algo: str | None = None
+    action_repeat: int = 1  # the run's algo.action_repeat: world steps a checkpoint's action is held for
 
     def __post_init__(self) -> None:
         if self.kind not in POLICIES:
@@ -344,8 +345,9 @@ class EpisodeRunner:
         if self.policy.kind == "random":
             rng = np.random.default_rng(task.episode_seed)
             return lambda env, obs: rng.uniform(-1.0, 1.0, size=2).astype(np.float32)
-        model = self.model
-        return lambda env, obs: model.predict(obs, deterministic=True)[0]
+        from vlmrl.rl.checkpoints import checkpoint_actor
+
+        return checkpoint_actor(self.model, self.policy.action_repeat)
 
     def run(self, task: EpisodeTask) -> RouteEpisode:
         """Drive one task's episode to its end; its record."""

@@ -44,7 +44,7 @@ def validator(config: ExperimentConfig) -> Validator:
     tasks = plan_tasks(settings, map_routes(settings))  # checked now: a map too small fails before training
 
     def validate(model: Any, checkpoint: Path) -> dict[str, float]:
-        policy = PolicySpec("checkpoint", model_path=str(checkpoint), algo=config.algo.name)
+        policy = PolicySpec("checkpoint", str(checkpoint), config.algo.name, config.algo.action_repeat)
         return summarize_routes(run_tasks(tasks, policy, jobs=1, progress=False, model=model))
 
     return validate

@@ -182,7 +182,7 @@ class TraceRunner:
         from vlmrl.eval.protocol import episode_seed
         from vlmrl.metrics import ROUTE_DEVIATION, ROUTE_DEVIATION_M, SUCCESS_RADIUS_M
         from vlmrl.rewards import reward_method_from_config
-        from vlmrl.rl.checkpoints import check_spaces, load_policy_model
+        from vlmrl.rl.checkpoints import check_spaces, checkpoint_actor, load_policy_model
         from vlmrl.worlds import make_env
 
         config = request.run.config
@@ -206,8 +206,9 @@ class TraceRunner:
                 options={"route": (route["start"], route["goal"])},
             )
             states, frames, termination = [], [], None
+            act = checkpoint_actor(model, config.algo.action_repeat)
             while termination is None:
-                obs, _, terminated, truncated, info = env.step(model.predict(obs, deterministic=True)[0])
+                obs, _, terminated, truncated, info = env.step(act(env, obs))
                 state = info["state"]
                 states.append(state)
                 frames.append(np.array(env.vlm_frame(), copy=True))

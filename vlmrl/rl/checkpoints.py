@@ -18,9 +18,12 @@ import re
 import shutil
 import zipfile
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from vlmrl.config import ExperimentConfig, load_config
 from vlmrl.core.errors import UserError
@@ -378,6 +381,22 @@ def load_policy_model(model_path: str | Path, algo: str, device: str = "cpu") ->
     if model.device.type == "cpu" and not cpu_supports_bf16():
         set_autocast_bf16(model, False)
     return model
+
+
+def checkpoint_actor(model: Any, action_repeat: int = 1) -> Callable[[Any, Any], np.ndarray]:
+    """A fresh deterministic actor for one episode, action = actor(env, obs): the model decides on every
+    `action_repeat`-th world step and its action is held in between, as it was in training."""
+    held: list[np.ndarray] = []
+    steps = 0
+
+    def act(env: Any, obs: Any) -> np.ndarray:
+        nonlocal steps
+        if steps % action_repeat == 0:
+            held[:] = [model.predict(obs, deterministic=True)[0]]
+        steps += 1
+        return held[0]
+
+    return act
 
 
 def describe_space(space: Any) -> str:

@@ -50,7 +50,26 @@ def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int 
         world_kwargs=world_kwargs,
         disable_env_checker=True,
     )
+    if config.algo.action_repeat > 1:
+        env = ActionRepeat(env, config.algo.action_repeat)
     return LabellingInputs(env, with_frames)
+
+
+class ActionRepeat(gym.Wrapper):
+    """Each action held for `repeat` world steps (fewer where the episode ends): one transition per decision,
+    its observation, info and reward those of its last world step, which is the state the labeller rewards."""
+
+    def __init__(self, env: gym.Env, repeat: int) -> None:
+        super().__init__(env)
+        self.repeat = repeat
+
+    def step(self, action: Any):
+        """Step the env up to `repeat` times with `action`; what the last step returned."""
+        for _ in range(self.repeat):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                break
+        return obs, reward, terminated, truncated, info
 
 
 class EnvFactory:

@@ -386,15 +386,14 @@ def load_policy_model(model_path: str | Path, algo: str, device: str = "cpu") ->
 def checkpoint_actor(model: Any, action_repeat: int = 1) -> Callable[[Any, Any], np.ndarray]:
     """A fresh deterministic actor for one episode, action = actor(env, obs): the model decides on every
     `action_repeat`-th world step and its action is held in between, as it was in training."""
-    held: list[np.ndarray] = []
-    steps = 0
+    steps, action = 0, np.zeros(0, dtype=np.float32)
 
     def act(env: Any, obs: Any) -> np.ndarray:
-        nonlocal steps
+        nonlocal steps, action
         if steps % action_repeat == 0:
-            held[:] = [model.predict(obs, deterministic=True)[0]]
+            action = model.predict(obs, deterministic=True)[0]
         steps += 1
-        return held[0]
+        return action
 
     return act
 

@@ -34,6 +34,23 @@ class LabellingInputs(gym.Wrapper):
         return obs, 0.0, terminated, truncated, info
 
 
+class ActionRepeat(gym.Wrapper):
+    """Each action held for `repeat` world steps (fewer where the episode ends): one transition per decision,
+    its observation, info and reward those of its last world step, which is the state the labeller rewards."""
+
+    def __init__(self, env: gym.Env, repeat: int) -> None:
+        super().__init__(env)
+        self.repeat = repeat
+
+    def step(self, action: Any):
+        """Step the env up to `repeat` times with `action`; what the last step returned."""
+        for _ in range(self.repeat):
+            obs, reward, terminated, truncated, info = self.env.step(action)
+            if terminated or truncated:
+                break
+        return obs, reward, terminated, truncated, info
+
+
 def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int = 0) -> gym.Env:
     """One training env for the config's world, map and traffic; on CARLA, env `rank` uses its own server
     port (`carla.port + rank * carla.port_stride`, or `carla.ports[rank]`) and Traffic Manager port."""
@@ -53,23 +70,6 @@ def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int 
     if config.algo.action_repeat > 1:
         env = ActionRepeat(env, config.algo.action_repeat)
     return LabellingInputs(env, with_frames)
-
-
-class ActionRepeat(gym.Wrapper):
-    """Each action held for `repeat` world steps (fewer where the episode ends): one transition per decision,
-    its observation, info and reward those of its last world step, which is the state the labeller rewards."""
-
-    def __init__(self, env: gym.Env, repeat: int) -> None:
-        super().__init__(env)
-        self.repeat = repeat
-
-    def step(self, action: Any):
-        """Step the env up to `repeat` times with `action`; what the last step returned."""
-        for _ in range(self.repeat):
-            obs, reward, terminated, truncated, info = self.env.step(action)
-            if terminated or truncated:
-                break
-        return obs, reward, terminated, truncated, info
 
 
 class EnvFactory:

@@ -4,7 +4,8 @@ it is also the body of a Ray task.
 
 A minutes budget is the trainer's own `train.budget_minutes`, given to a fresh start with `--set`: the
 trainer saves its training minutes with every checkpoint and counts on from them when resumed, so a
-resumed attempt is just `vlmrl train --resume` and the run's config.yaml is never rewritten.
+resumed attempt is just `vlmrl train --resume` and the run's config.yaml is not rewritten for it (only
+the cpu profile's bf16 is dropped on a CPU without it, docs/reliability.md).
 """
 
 from __future__ import annotations

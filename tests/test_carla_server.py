@@ -160,6 +160,33 @@ def test_every_spawned_actor_is_destroyed_on_reset_and_on_close_after_an_error(s
     assert live(second) == []
 
 
+def test_walkers_are_spawned_walk_and_are_destroyed_with_their_controllers(server):
+    world = open_world()
+    try:
+        world.set_pedestrians(12)
+        world.reset(2)
+        x, y, yaw_deg = world.graph.spawn_points[0]
+        world.spawn_ego(x, y, yaw_deg)
+        walkers, controllers = world.actors.ids("walker"), world.actors.ids("controller")
+        assert 0 < len(controllers) <= len(walkers) <= 12
+        for _ in range(45):
+            snap = world.step(None)
+        walking = len(snap.walker_ids)
+        assert set(snap.walker_ids.tolist()) <= set(walkers) and walking == len(controllers)
+        assert snap.walker_xy.shape == (walking, 2) and snap.walker_extent.shape == (walking, 2)
+        assert np.isfinite(snap.walker_xy).all() and (snap.walker_speed_ms > 0.1).any(), "no walker walks"
+        first = walkers + controllers
+        world.reset(3)
+        assert live(first) == []
+        world.set_pedestrians(0)
+        assert world.actors.ids("walker") == [] and world.actors.ids("controller") == []
+        world.set_pedestrians(4)
+        later = world.actors.ids("walker") + world.actors.ids("controller")
+    finally:
+        world.close()
+    assert live(later) == []
+
+
 def test_traffic_lights_reach_the_snapshots_signals(server):
     world = open_world()
     try:

@@ -40,6 +40,18 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv,
     assert not run_dir.exists()
 
 
+def test_reference_minutes_scale_a_cpu_budget_by_the_cpu_rate_and_a_wall_budget_by_the_wall_rate():
+    from vlmrl.bench.learn import REFERENCE_UPDATES_PER_S, reference_minutes
+
+    # A machine as fast as the reference per CPU-second, shared with another process: half the wall rate.
+    shared = {
+        "sac_updates_per_second": REFERENCE_UPDATES_PER_S / 2,
+        "sac_updates_per_cpu_second": REFERENCE_UPDATES_PER_S,
+    }
+    assert reference_minutes(60.0, "cpu", shared) == 60.0
+    assert reference_minutes(60.0, "wall", shared) == 30.0
+
+
 @pytest.mark.slow
 def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
     sets = [arg for item in TINY for arg in ("--set", item)]
@@ -52,7 +64,8 @@ def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
     assert [round(p["minutes"], 1) for p in run["curve"]][:2] == [0.2, 0.4]
     assert run["test"]["episodes"] == 10 and run["tested_checkpoint"] == "best"
     assert set(run["minutes_to_validation_sr"]) == {"0.5", "0.8", "0.9"}
-    assert result["machine_speed"]["sac_updates_per_second"] > 0
+    speed = result["machine_speed"]
+    assert speed["sac_updates_per_second"] > 0 and speed["sac_updates_per_cpu_second"] > 0
     # The test episodes are also the run's eval/eval.json, where `vlmrl report` looks for them.
     document = json.loads((tmp_path / "0-chen_sac" / "eval" / "eval.json").read_text())
     assert document["overall"]["SR"] == pytest.approx(run["test"]["SR"])

@@ -97,10 +97,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         result["sharing"] = "each run in its own process pinned to one core"
         with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
             result["runs"] = list(pool.map(learn, jobs))
-    speed = result["machine_speed"]
-    scale = speed["sac_updates_per_second"] / REFERENCE_UPDATES_PER_S
-    result["reference_minutes"] = round(budget * scale, 2)
+    result["reference_minutes"] = reference_minutes(budget, result["budget"]["kind"], result["machine_speed"])
     return result
+
+
+def reference_minutes(budget: float, kind: str, speed: dict[str, float]) -> float:
+    """The development machine's minutes that do this budget's learning: scaled by the SAC update rate per
+    CPU-second for a CPU budget (what the run gets on a shared machine), per wall second for a wall one."""
+    rate = speed["sac_updates_per_cpu_second"] if kind == "cpu" else speed["sac_updates_per_second"]
+    return round(budget * rate / REFERENCE_UPDATES_PER_S, 2)
 
 
 def _budget(args: argparse.Namespace, every: float) -> dict[str, Any]:
@@ -209,7 +214,8 @@ def _curve(path: Path) -> list[dict[str, float]]:
 
 def machine_speed() -> dict[str, float]:
     """Two fixed micro-benchmarks: DrivingEnv steps/s (grid_small, 20 cars, the autopilot, 600 steps)
-    and CPU-profile SAC gradient steps/s (the default network, batch 64, 12 steps, one thread)."""
+    and CPU-profile SAC gradient steps per wall second and per CPU-second of the measuring thread (the
+    default network, batch 64, 12 steps, one thread); on a shared machine only the second holds still."""
     import torch
 
     from vlmrl.envs.autopilot import Autopilot
@@ -227,15 +233,20 @@ def machine_speed() -> dict[str, float]:
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        updates = _update_rate(env)
+        per_wall_s, per_cpu_s = _update_rates(env)
     finally:
         torch.set_num_threads(threads)
         env.close()
-    return {"env_steps_per_second": round(env_rate, 1), "sac_updates_per_second": round(updates, 2)}
+    return {
+        "env_steps_per_second": round(env_rate, 1),
+        "sac_updates_per_second": round(per_wall_s, 2),
+        "sac_updates_per_cpu_second": round(per_cpu_s, 2),
+    }
 
 
-def _update_rate(env) -> float:
-    """Gradient steps/s of the default config's SAC (CPU profile) on a buffer of real observations."""
+def _update_rates(env) -> tuple[float, float]:
+    """Gradient steps per wall second and per CPU-second of this thread, of the default config's SAC (CPU
+    profile) on a buffer of real observations."""
     from stable_baselines3 import SAC
 
     from vlmrl.rl.algorithms import policy_kwargs
@@ -255,6 +266,6 @@ def _update_rate(env) -> float:
     )
     model.learn(200)
     model.train(gradient_steps=2, batch_size=64)  # warm-up
-    started = time.perf_counter()
+    started, started_cpu = time.perf_counter(), time.thread_time()
     model.train(gradient_steps=12, batch_size=64)
-    return 12 / (time.perf_counter() - started)
+    return 12 / (time.perf_counter() - started), 12 / (time.thread_time() - started_cpu)

@@ -215,7 +215,7 @@ def _curve(path: Path) -> list[dict[str, float]]:
 def machine_speed() -> dict[str, float]:
     """Two fixed micro-benchmarks: DrivingEnv steps/s (grid_small, 20 cars, the autopilot, 600 steps)
     and CPU-profile SAC gradient steps per wall second and per CPU-second of the measuring thread (the
-    default network, batch 64, 12 steps, one thread); on a shared machine only the second holds still."""
+    default network, batch 64, 12 steps, one thread); on a shared machine the second falls much less."""
     import torch
 
     from vlmrl.envs.autopilot import Autopilot

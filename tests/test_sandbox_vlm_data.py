@@ -22,6 +22,9 @@ from vlmrl.sandbox.evaluate import load_goals, roc_auc
 from vlmrl.sandbox.scenes import (
     EGO_HALF_LENGTH_M,
     FOLLOW_GAP_M,
+    FOLLOWER_GAP_M,
+    FOLLOWER_SITUATIONS,
+    IMMINENT_BEHIND_GAP_M,
     IMMINENT_GAP_M,
     PASSING_DISTANCE_M,
     QUEUE_MAX_SPEED_MS,
@@ -143,6 +146,35 @@ def test_scenes_set_up_the_situation_they_are_labelled_with(sampler):
         off = sampler.sample(Situation.OFF_ROAD, Place.ROAD, rng)
         near = graph.nearest(off.ego_xy[None])
         assert near.distance_m[0] > graph.point_width[near.point[0]] / 2
+
+
+def _behind_in_lane(scene) -> list[tuple[float, float]]:
+    """(bumper gap m, closing speed m/s) of each vehicle behind the ego in its lane, heading its way."""
+    forward = np.array([np.cos(scene.ego_yaw_rad), np.sin(scene.ego_yaw_rad)])
+    offsets = scene.actor_xy - scene.ego_xy
+    along, across = offsets @ forward, np.abs(offsets @ np.array([-forward[1], forward[0]]))
+    same_way = np.cos(scene.actor_yaw_rad - scene.ego_yaw_rad) > 0.9
+    behind = (along < 0) & (across < 1.5) & same_way
+    gaps = -along[behind] - scene.ego_extent[0] - scene.actor_extent[behind, 0]
+    return list(zip(gaps, scene.actor_speed_ms[behind] - scene.ego_speed_ms, strict=True))
+
+
+def test_close_safe_traffic_has_followers_that_keep_their_distance(sampler):
+    """A share of following, queued and passing scenes put a vehicle behind the ego that closes no faster
+    than gap / SAFE_TTC_S (queued behind a standing ego), unlike the one about to hit it from behind.
+    Judged within 5.5 m, where no distant traffic is (11 m between centres)."""
+    rng = np.random.default_rng(1)
+    with_follower = 0
+    for i in range(90):
+        scene = sampler.sample(FOLLOWER_SITUATIONS[i % 3], (Place.ROAD, Place.JUNCTION)[i % 2], rng)
+        near = [(gap, closing) for gap, closing in _behind_in_lane(scene) if gap < 5.5]
+        with_follower += bool(near)
+        for gap, closing in near:
+            assert gap > FOLLOWER_GAP_M[0] - 0.5 and closing <= gap / SAFE_TTC_S + 0.1, (gap, closing)
+    assert 15 <= with_follower <= 55, with_follower
+    rear = [sampler.sample(Situation.IMMINENT_REAR, Place.ROAD, rng) for _ in range(40)]
+    from_behind = [(g, c) for scene in rear for g, c in _behind_in_lane(scene) if g <= IMMINENT_BEHIND_GAP_M]
+    assert from_behind and all(closing >= 3.0 for _, closing in from_behind)
 
 
 def test_scenes_render_and_are_reproducible(sampler):

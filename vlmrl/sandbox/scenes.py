@@ -4,7 +4,10 @@ the simulator's own RGB frame renderer, so training and reward-time frames look 
 
 Every vehicle gets a speed, which the frame shows as a trail behind it, and gap and speed agree with the
 label: an imminent collision closes at 3 m/s or more and makes contact within IMMINENT_TTC_S, while a
-followed or queued vehicle ahead would take at least SAFE_TTC_S to be reached.
+followed or queued vehicle ahead would take at least SAFE_TTC_S to be reached. Close, safe traffic also
+gets a follower behind the ego (FOLLOWER_SHARE of those scenes), at a gap it would close no sooner than
+SAFE_TTC_S: a car queued behind a waiting ego is no danger, and the only cars right behind the ego were
+once those about to hit it.
 
 Walkers (magenta boxes, as the env's VLM frame draws them) stand on the map's walkways (LaneGraph walk_*):
 on sidewalks, on crossings, or on the road ahead of the ego; one the ego is about to hit is reached
@@ -38,6 +41,10 @@ QUEUE_MAX_SPEED_MS = 1.5
 WAITING_MAX_SPEED_MS = 2.0  # the ego's speed while a car crosses ahead of it
 QUEUE_GAP_M = (1.6, 3.5)
 FOLLOW_GAP_M = (4.5, 14.0)
+FOLLOWER_SITUATIONS = (Situation.FOLLOWING, Situation.QUEUED, Situation.PASSING)
+FOLLOWER_SHARE = 0.4  # of FOLLOWER_SITUATIONS' scenes, which get a vehicle behind the ego
+FOLLOWER_GAP_M = (1.6, 7.0)  # its bumper gap (the frame shows about 7 m behind the ego)
+FOLLOWER_HEADWAY_S = 0.6  # and never less than this many seconds of the ego's speed
 TRAFFIC_MIN_DISTANCE_M = 11.0  # centre distance of a "keeps its distance" vehicle from the ego
 CLEAR_PATH_S = 1.5  # distant traffic leaves the ego's lane ahead free for this many seconds of its speed
 PATH_HALF_WIDTH_M = 2.5
@@ -165,6 +172,8 @@ class SceneSampler:
             actors = []
         else:
             actors, ego_speed = made
+            if situation in FOLLOWER_SITUATIONS and rng.random() < FOLLOWER_SHARE:
+                actors += self._follower(ego, ego_extent, ego_speed, rng) or []
             if self.background_walkers and rng.random() < self.background_walkers:
                 walkers = self._sidewalk_walkers(ego, ego_extent, int(rng.integers(1, 4)), rng)
         if situation not in (Situation.CLEAR, Situation.OFF_ROAD) and rng.random() < 0.5:
@@ -292,6 +301,14 @@ class SceneSampler:
             return None
         xy = pose.xy + _right(pose.yaw) * rng.normal(0.0, 0.25)
         return [(xy, pose.yaw + np.deg2rad(rng.normal(0.0, wobble_deg)), extent, speed)]
+
+    def _follower(self, ego: Pose, ego_extent, ego_speed: float, rng) -> list | None:
+        """A vehicle behind the ego in its lane that would close the gap no sooner than SAFE_TTC_S (queued
+        behind it when the ego stands), or None where the lane behind does not reach."""
+        extent = np.array([rng.uniform(*EGO_HALF_LENGTH_M), rng.uniform(*HALF_WIDTH_M)])
+        gap = rng.uniform(*FOLLOWER_GAP_M)
+        speed = max(ego_speed + rng.uniform(-3.0, gap / SAFE_TTC_S), 0.0)
+        return self._along(ego, ego_extent, extent, gap, speed, rng, wobble_deg=3.0, behind=True)
 
     def _queue(self, ego: Pose, ego_extent, ego_speed: float, rng):
         """One to three vehicles ahead, each a short gap behind the next, crawling about as slowly as the

@@ -208,6 +208,6 @@ def test_class7_maps_route_info_and_bench_maps(workspace, capsys):
 
 def test_class7_vlm_score_defaults_to_the_configs_model_and_names_openclip(capsys):
     args = build_parser().parse_args(["vlm", "score", "frame.png"])
-    assert args.model == load_config("vlm_rl").vlm.model == "vlmrl-sandbox"
+    assert args.model == load_config("vlm_rl").vlm.model == "vlmrl-sandbox-followers"
     code, out, _ = cli(["vlm", "score", "--help"], capsys)
     assert code == 0 and "OpenCLIP by ARCH/TAG, e.g. ViT-bigG-14" in " ".join(out.split())

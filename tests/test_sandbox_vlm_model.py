@@ -1,4 +1,4 @@
-"""The shipped sandbox VLM: loads offline, unit-norm deterministic embeddings, frozen MiniLM text tower,
+"""The shipped sandbox VLMs (the configs' model unless a test names another): load offline, unit-norm deterministic embeddings, frozen MiniLM text tower,
 a short training run that lowers the contrastive loss, and the evaluation command."""
 
 from __future__ import annotations
@@ -10,8 +10,10 @@ import pytest
 import torch
 
 from vlmrl.cli import main
+from vlmrl.config import DEFAULT_VLM_MODEL
 from vlmrl.sandbox.captions import Place, Situation, caption_bank
-from vlmrl.vlm.sandbox.model import FROZEN_PREFIX, SHIPPED_FOLDER, build_model, load_model, minilm_folder
+from vlmrl.vlm.sandbox import SHIPPED_MODELS, model_folder
+from vlmrl.vlm.sandbox.model import FROZEN_PREFIX, build_model, load_model, minilm_folder
 
 MAX_SHIPPED_MB = 25.0
 
@@ -23,7 +25,7 @@ def encoder():
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("HF_HUB_OFFLINE", "1")
         patch.setenv("TRANSFORMERS_OFFLINE", "1")
-        yield load_encoder("vlmrl-sandbox", device="cpu")
+        yield load_encoder(DEFAULT_VLM_MODEL, device="cpu")
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +42,10 @@ def frames():
 def test_shipped_weights_are_small_and_load_offline(encoder):
     from vlmrl.vlm.sandbox.model import SandboxEncoder
 
-    size_mb = sum(p.stat().st_size for p in SHIPPED_FOLDER.iterdir()) / 2**20
-    assert size_mb <= MAX_SHIPPED_MB
-    assert isinstance(encoder, SandboxEncoder) and encoder.name == "vlmrl-sandbox"
+    for name in SHIPPED_MODELS:
+        size_mb = sum(p.stat().st_size for p in model_folder(name).iterdir()) / 2**20
+        assert size_mb <= MAX_SHIPPED_MB, name
+    assert isinstance(encoder, SandboxEncoder) and encoder.name == DEFAULT_VLM_MODEL
     assert encoder.embed_dim == 384
 
 
@@ -246,9 +249,10 @@ def _rear_end_run(graph, seed: int, crash: bool):
 
 def test_target_speed_drops_before_rear_ending_a_standing_car(encoder):
     """The issue's case, on the held-out town: driving at 23 km/h into a standing car, the frame 0.4 s
-    before contact asks for a clearly lower target speed (shipped vlm_rl window) than the autopilot waiting
-    behind the same car, and the contact frame for about 0 (median of three runs; the first model asked
-    for full speed until contact: 1.0 at 2 s, 1 s and 0.4 s)."""
+    before contact asks for a clearly lower target speed (the vlm_rl config's window) than the autopilot
+    waiting behind the same car, and the contact frame for about 0. One frame is one drawing, so each is
+    judged by the median of three runs (the first model asked for full speed until contact: 1.0 at 2 s,
+    1 s and 0.4 s)."""
     from vlmrl.config import load_config
     from vlmrl.maps import load_map
     from vlmrl.rewards import reward_method_from_config
@@ -260,19 +264,17 @@ def test_target_speed_drops_before_rear_ending_a_standing_car(encoder):
     def normalised(frames):
         return method.normalised(method.score(encoder.encode_images(np.stack(frames)), prompts))
 
-    frames, crashed = _rear_end_run(graph, seed=1, crash=True)
-    assert crashed
-    one_s, close = normalised([frames[-16], frames[-7]])  # 1 s and 0.4 s before contact at 15 Hz
-    contacts = [normalised([frames[-1]])[0]]
-    for seed in (2, 3):  # one contact frame is one drawing: judge the contact by three runs' median
+    before = []  # per run: 1 s, 0.4 s and 0 s before contact (15 Hz)
+    for seed in (1, 2, 3):
         frames, crashed = _rear_end_run(graph, seed=seed, crash=True)
         assert crashed
-        contacts.append(normalised([frames[-1]])[0])
+        before.append(normalised([frames[-16], frames[-7], frames[-1]]))
+    one_s, close, contact = np.median(before, axis=0)
     frames, crashed = _rear_end_run(graph, seed=1, crash=False)
     assert not crashed
     waiting = normalised(frames[-30:]).mean()
-    assert close < one_s < 0.9 and close < waiting - 0.15, (one_s, close, waiting)
-    assert np.median(contacts) < 0.1 and max(contacts) < 0.2, contacts
+    assert close < one_s < 0.9 and close < waiting - 0.15, (before, waiting)
+    assert contact < 0.1 and max(run[2] for run in before) < 0.2, before
 
 
 def test_the_shipped_pedestrian_model_tells_a_hit_walker_from_one_crossing_ahead(held_out_scenes):

@@ -135,12 +135,28 @@ def test_stub_window_is_exact(monkeypatch, capsys):
     assert [pair["window"]["theta_min"], pair["window"]["theta_max"]] == pytest.approx(expected, abs=1e-6)
 
 
+@pytest.mark.parametrize(("method", "alpha"), [("vlm_rl_pos", 1.0), ("vlm_rl_neg", 0.0)])
+def test_ablation_window_is_on_its_own_score(method, alpha, monkeypatch, capsys):
+    """`--method vlm_rl_pos` windows sim(pos) alone, `vlm_rl_neg` -sim(neg) alone (their configs' scores)."""
+    monkeypatch.setattr(vlmrl.vlm, "load_encoder", lambda *a, **k: _StubEncoder())
+    frames = _frames(collision=200, imminent=150, close_traffic=10, clear=0)
+    monkeypatch.setattr(calibrate_module, "rollout_frames", lambda *a, **k: frames)
+    assert main(["vlm", "calibrate", "--model", "stub", "--method", method, "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert (result["method"], result["alpha"]) == (method, alpha)
+    angle = np.array([200, 10]) / 255 * np.pi / 2
+    expected = np.cos(angle) if alpha == 1 else -np.sin(angle)
+    (pair,) = result["pairs"]
+    assert [pair["window"]["theta_min"], pair["window"]["theta_max"]] == pytest.approx(expected, abs=1e-6)
+
+
 @pytest.mark.parametrize(
     ("extra", "goals", "message"),
     [
         (["--map", "nowhere"], None, "unknown map 'nowhere'"),
         (["--rollouts", "0"], None, "--rollouts must be at least 1"),
         (["--rollouts", "-3"], None, "--rollouts must be at least 1"),
+        (["--method", "vlm_rm"], None, "--method must be one of vlm_rl, vlm_rl_pos, vlm_rl_neg"),
         (["--goals", "/nonexistent/goals.json"], None, "not found"),
         ([], "{not json", "is not valid JSON"),
         ([], [{"name": "blank", "positive": "   ", "negative": "a crash"}], "the positive goal is empty"),

@@ -36,7 +36,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"
 # The largest seed (`seed`, every command's `--seed`): numpy and torch take 0..2**32-1 and runs add offsets.
 MAX_SEED = 2**31 - 1
 # The offline model the shipped configs use (vlm.sandbox's name; this layer cannot import it).
-DEFAULT_VLM_MODEL = "vlmrl-sandbox"
+DEFAULT_VLM_MODEL = "vlmrl-sandbox-followers"
 # The most walkers env.pedestrians may ask for (a town's sidewalks hold a few hundred at walking spacing).
 MAX_PEDESTRIANS = 1000
 # env.traffic_lights: off (every light green, the paper's setting), observe (drawn and counted), obey (also ends).

@@ -10,6 +10,7 @@ import json
 import math
 from pathlib import Path
 
+from vlmrl.config import DEFAULT_VLM_MODEL
 from vlmrl.vlm.sandbox import SANDBOX_KEY, SANDBOX_NAME, accepts_sandbox, model_folder
 
 DEFAULT_HELD_OUT = "grid_large"
@@ -56,7 +57,9 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
         "traffic), scores them with each {positive, negative} goal pair and prints ROC AUC per pair.",
     )
     parser.add_argument(
-        "--model", default=SANDBOX_NAME, help=f"model name or folder (default {SANDBOX_NAME})"
+        "--model",
+        default=DEFAULT_VLM_MODEL,
+        help=f"model name or folder (default {DEFAULT_VLM_MODEL}, the configs' model)",
     )
     parser.add_argument(
         "--map", help="shipped town or .xodr path (default: the model's held-out town, else grid_large)"
@@ -82,7 +85,7 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> None:
         "calibrate",
         help="derive a model's VLM-RL window [theta_min, theta_max] from simulator crashes and close traffic",
         description="Collects the frames of `eval-sandbox --rollouts N` on MAP (dense traffic, an autopilot "
-        "that turns reckless, until N vehicle crashes), scores them with the vlm_rl reward's CLG score per "
+        "that turns reckless, until N vehicle crashes), scores them with the --method reward's CLG score per "
         "goal pair and sets theta_min to the median score of the collision frames and theta_max to the "
         "median of the autopilot's close-traffic frames (nearest vehicle 3-10 m). Prints the medians per "
         "frame kind, how the window treats close-traffic and imminent-collision frames, and the config "
@@ -108,6 +111,11 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument(
         "--seed", type=int, default=1, help="seed of the episodes (default 1, as eval-sandbox)"
+    )
+    parser.add_argument(
+        "--method",
+        default="vlm_rl",
+        help="the reward whose score is windowed: vlm_rl (alpha 0.5, default), vlm_rl_pos or vlm_rl_neg",
     )
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     parser.add_argument(
@@ -214,17 +222,21 @@ def run_calibrate(args: argparse.Namespace) -> int:
     """Derive theta_min / theta_max per goal pair; print them with the config lines to use."""
     from vlmrl.core.errors import UserError
     from vlmrl.maps import load_map
-    from vlmrl.sandbox.calibrate import PAPER_PAIR, calibrate, check_goals
+    from vlmrl.sandbox.calibrate import METHODS, PAPER_PAIR, calibrate, check_goals
     from vlmrl.sandbox.evaluate import load_goals
     from vlmrl.vlm import load_encoder
 
     if args.rollouts < 1:
         raise UserError(f"--rollouts must be at least 1 (got {args.rollouts})")
+    if args.method not in METHODS:
+        raise UserError(f"--method must be one of {', '.join(METHODS)} (got {args.method!r})")
     goals = load_goals(args.goals) if args.goals else [PAPER_PAIR]
     check_goals(goals)
     graph = load_map(args.map)
     encoder = load_encoder(args.model, device=args.device)
-    result = calibrate(encoder, graph, goals, args.rollouts, args.seed, progress=not args.json)
+    result = calibrate(
+        encoder, graph, goals, args.rollouts, args.seed, progress=not args.json, method=args.method
+    )
     failed = [pair["error"] for pair in result["pairs"] if pair["window"] is None]
     if len(failed) == len(result["pairs"]):
         raise UserError("; ".join(failed))

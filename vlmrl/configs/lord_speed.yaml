@@ -9,7 +9,7 @@ env:
   map: grid_small
   traffic: regular
 vlm:
-  model: vlmrl-sandbox
+  model: vlmrl-sandbox-followers
 reward:
   method: lord_speed
 algo:

@@ -9,12 +9,12 @@ env:
   map: grid_small
   traffic: regular
 vlm:
-  model: vlmrl-sandbox
+  model: vlmrl-sandbox-followers
 reward:
   method: vlm_rl_pos
   # Window on sim(pos) for the offline model, by the vlm_rl rule (docs/offline_vlm.md, "Thresholds"):
   # the median of its collision frames and of the autopilot's close-traffic frames.
-  params: {theta_min: -0.2, theta_max: 0.2}
+  params: {theta_min: -0.15, theta_max: 0.2}
 algo:
   name: sac
   net_arch: [500, 300]

@@ -9,13 +9,13 @@ env:
   map: grid_small
   traffic: regular
 vlm:
-  model: vlmrl-sandbox
+  model: vlmrl-sandbox-followers
 reward:
   method: vlm_rl
   # The offline model's own CLG window (docs/offline_vlm.md, "Thresholds"): theta_min at the median
   # score of its collision frames, theta_max at the median of the autopilot's close-traffic frames.
   # The reference's [-0.015, 0] is for OpenCLIP ViT-bigG-14 (the vlm_rl_clip_* configs keep it).
-  params: {theta_min: -0.2, theta_max: 0.15}
+  params: {theta_min: -0.2, theta_max: 0.1}
 algo:
   name: ppo
   net_arch: [500, 300]

@@ -9,12 +9,12 @@ env:
   map: grid_small
   traffic: regular
 vlm:
-  model: vlmrl-sandbox
+  model: vlmrl-sandbox-followers
 reward:
   method: vlm_sr
   # Success threshold on sim(target) for the offline model (the reference's 0.32 is OpenCLIP's):
-  # midway between the medians of its collision (-0.14) and close-traffic (+0.28) frames.
-  params: {threshold: 0.07}
+  # midway between the medians of its collision (-0.13) and close-traffic (+0.32) frames.
+  params: {threshold: 0.09}
 algo:
   name: sac
   net_arch: [500, 300]

@@ -1,9 +1,10 @@
 """A model's VLM-RL window [theta_min, theta_max] (Eq. 10), derived from real simulator frames.
 
 The rule of docs/offline_vlm.md ("Thresholds"): theta_min is the median CLG score (Eq. 7, as the
-`vlm_rl` reward computes it: alpha sim(pos) - (1 - alpha) sim(neg)) of the collision frames, so a frame
-that looks like a crash asks for target speed 0, and theta_max the median of the autopilot's
-close-traffic frames (nearest vehicle 3-10 m, no collision), so ordinary traffic asks for full speed.
+method's reward computes it: alpha sim(pos) - (1 - alpha) sim(neg), alpha 0.5 for `vlm_rl`, 1 and 0 for
+the pos/neg ablations) of the collision frames, so a frame that looks like a crash asks for target speed
+0, and theta_max the median of the autopilot's close-traffic frames (nearest vehicle 3-10 m, no
+collision), so ordinary traffic asks for full speed.
 The frames are those `vlmrl vlm eval-sandbox --rollouts N` scores (`evaluate.rollout_frames`).
 """
 
@@ -21,7 +22,7 @@ from vlmrl.core.vocabulary import NEGATIVE_GOAL, POSITIVE_GOAL
 from vlmrl.rewards import create_reward_method
 from vlmrl.sandbox.evaluate import ROLLOUT_EPISODES_PER_CRASH, GoalPair, rollout_frames
 
-METHOD = "vlm_rl"
+METHODS = ("vlm_rl", "vlm_rl_pos", "vlm_rl_neg")  # the windowed CLG methods: full, pos-only, neg-only
 KINDS = ("collision", "imminent", "last_second", "close_traffic", "safe_traffic", "clear")
 PAPER_PAIR = GoalPair("paper", POSITIVE_GOAL, NEGATIVE_GOAL)
 
@@ -41,8 +42,9 @@ def calibrate(
     n_rollouts: int = 40,
     seed: int = 1,
     progress: bool = True,
+    method: str = METHODS[0],
 ) -> dict:
-    """Collect rollout frames until `n_rollouts` vehicle crashes and derive the window per goal pair.
+    """Collect rollout frames until `n_rollouts` vehicle crashes and derive `method`'s window per goal pair.
 
     Each pair's row holds the CLG scores per frame kind (`scores`), their medians, the window (None, with
     `error`, when the collision median is not below the close-traffic median) and how the window treats
@@ -50,6 +52,8 @@ def calibrate(
     """
     if n_rollouts < 1:
         raise UserError(f"--rollouts must be at least 1 (got {n_rollouts})")
+    if method not in METHODS:
+        raise UserError(f"--method must be one of {', '.join(METHODS)} (got {method!r})")
     check_goals(goals)
     started = time.perf_counter()
     frames = rollout_frames(graph, n_rollouts, seed, progress)
@@ -62,13 +66,13 @@ def calibrate(
                 "raise --rollouts or try another --seed or --map"
             )
     embeddings = {kind: encoder.encode_images(frames[kind]) for kind in KINDS if counts[kind]}
-    pairs = [_calibrate_pair(encoder, embeddings, pair) for pair in goals]
+    pairs = [_calibrate_pair(encoder, embeddings, pair, method) for pair in goals]
     return {
         "model": encoder.name,
         "map": graph.name,
         "seed": seed,
         "rollouts": n_rollouts,
-        "method": METHOD,
+        "method": method,
         "alpha": pairs[0]["alpha"],
         "frames": counts,
         "pairs": pairs,
@@ -76,9 +80,11 @@ def calibrate(
     }
 
 
-def _calibrate_pair(encoder: Encoder, embeddings: dict[str, np.ndarray], pair: GoalPair) -> dict:
+def _calibrate_pair(
+    encoder: Encoder, embeddings: dict[str, np.ndarray], pair: GoalPair, method_name: str
+) -> dict:
     goals = {"positive_goal": pair.positive, "negative_goal": pair.negative}
-    method = create_reward_method(METHOD, goals)
+    method = create_reward_method(method_name, goals)
     text = dict(
         zip(("positive", "negative"), encoder.encode_text([pair.positive, pair.negative]), strict=True)
     )
@@ -101,7 +107,7 @@ def _calibrate_pair(encoder: Encoder, embeddings: dict[str, np.ndarray], pair: G
             "window [theta_min, theta_max] is empty"
         )
         return row
-    windowed = create_reward_method(METHOD, {**goals, "theta_min": theta_min, "theta_max": theta_max})
+    windowed = create_reward_method(method_name, {**goals, "theta_min": theta_min, "theta_max": theta_max})
     normalised = {kind: windowed.normalised(s) for kind, s in scores.items()}
     row["window"] = {"theta_min": theta_min, "theta_max": theta_max}
     row["fractions"] = {

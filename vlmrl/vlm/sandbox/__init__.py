@@ -1,8 +1,10 @@
 """The offline sandbox VLM: frozen pretrained MiniLM text tower + small ViT trained on this simulator's frames.
 
-`vlmrl-sandbox` names the shipped weights (vlmrl/vlm/weights/sandbox), `vlmrl-sandbox-pedestrians` the
-shipped model that also saw walkers (for env.pedestrians > 0; docs/offline_vlm.md); a folder written by
-`vlmrl vlm train-sandbox` works as a model name too. Importing this package stays light (no torch).
+Shipped weights (vlmrl/vlm/weights/, docs/offline_vlm.md): `vlmrl-sandbox-followers`, the sandbox configs'
+model, which also saw walkers and cars queued behind a waiting ego; `vlmrl-sandbox`, the first model (the
+results measured before it, and the determinism trace); `vlmrl-sandbox-pedestrians`, the walker recipe
+without followers. A folder written by `vlmrl vlm train-sandbox` works as a model name too. Importing this
+package stays light (no torch).
 """
 
 from __future__ import annotations
@@ -18,7 +20,12 @@ if TYPE_CHECKING:
 SANDBOX_NAME = "vlmrl-sandbox"
 SANDBOX_KEY = "vlmrl_sandbox"  # the section of open_clip_config.json that marks a sandbox folder
 WEIGHTS_ROOT = Path(__file__).resolve().parents[1] / "weights"
-SHIPPED_MODELS = {SANDBOX_NAME: "sandbox", "vlmrl-sandbox-pedestrians": "sandbox_pedestrians"}  # name: folder
+FOLLOWERS_NAME = "vlmrl-sandbox-followers"
+SHIPPED_MODELS = {  # name: folder
+    SANDBOX_NAME: "sandbox",
+    "vlmrl-sandbox-pedestrians": "sandbox_pedestrians",
+    FOLLOWERS_NAME: "sandbox_followers",
+}
 
 
 def model_folder(name: str) -> Path:

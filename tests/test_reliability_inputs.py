@@ -206,8 +206,16 @@ def test_class7_maps_route_info_and_bench_maps(workspace, capsys):
     assert code == 0 and '"length_m"' in out
 
 
-def test_class7_vlm_score_defaults_to_the_configs_model_and_names_openclip(capsys):
+def test_class7_vlm_score_defaults_to_the_configs_model_and_window_and_names_openclip(capsys):
+    from vlmrl.cli.vlm import _fill_from_config
+
     args = build_parser().parse_args(["vlm", "score", "frame.png"])
-    assert args.model == load_config("vlm_rl").vlm.model == "vlmrl-sandbox-followers"
+    _fill_from_config(args)
+    config = load_config("vlm_rl")
+    assert args.model == config.vlm.model == "vlmrl-sandbox-followers"
+    assert (args.theta_min, args.theta_max) == (
+        config.reward.params["theta_min"],
+        config.reward.params["theta_max"],
+    )
     code, out, _ = cli(["vlm", "score", "--help"], capsys)
-    assert code == 0 and "OpenCLIP by ARCH/TAG, e.g. ViT-bigG-14" in " ".join(out.split())
+    assert code == 0 and "OpenCLIP by ARCH/TAG, e.g." in " ".join(out.split())

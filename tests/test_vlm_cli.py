@@ -47,9 +47,24 @@ def test_score_json_and_plot(tiny_folder, sequence, tmp_path, capsys):
     ]
     for r in rows:
         assert r["clg"] == pytest.approx(0.5 * r["sim_pos"] - 0.5 * r["sim_neg"])
-        expected = (np.clip(r["clg"], -0.5, 0.0) + 0.5) / 0.5
+        expected = (np.clip(r["clg"], -0.5, 0.1) + 0.5) / 0.6  # theta_max from vlm_rl
         assert r["normalised"] == pytest.approx(expected)
     assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and plot.stat().st_size > 10_000
+
+
+def test_score_takes_model_goals_and_window_from_the_config(tiny_folder, sequence, tmp_path, capsys):
+    folder, _ = sequence
+    config = tmp_path / "mine.yaml"
+    config.write_text(
+        f"vlm: {{model: {tiny_folder}, positive_goal: an empty road, device: cpu}}\n"
+        "reward: {method: vlm_rl, params: {alpha: 0.7, theta_min: -0.3, theta_max: 0.05}}\n"
+    )
+    assert main(["vlm", "score", str(folder), "--config", str(config), "--theta-max", "0.2", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["positive"] == "an empty road" and result["alpha"] == 0.7
+    assert (result["theta_min"], result["theta_max"]) == (-0.3, 0.2)  # the flag wins over the config
+    for r in result["images"]:
+        assert r["clg"] == pytest.approx(0.7 * r["sim_pos"] - 0.3 * r["sim_neg"])
 
 
 def test_score_table(tiny_folder, sequence, capsys):
@@ -63,7 +78,9 @@ def test_score_table(tiny_folder, sequence, capsys):
     ("extra", "message"),
     [
         (["--alpha", "2"], "--alpha 2.0: must lie in [0, 1]"),
-        (["--theta-min", "0.1"], "--theta-min 0.1 must be below --theta-max 0.0"),
+        (["--theta-min", "0.1", "--theta-max", "0.05"], "--theta-min 0.1 must be below --theta-max 0.05"),
+        (["--config", "chen_sac"], "config chen_sac: its reward 'chen' has no CLG score"),
+        (["--config", "no_such_config"], "unknown config 'no_such_config'"),
         (["/no/such/image.png"], "image /no/such/image.png not found"),
     ],
 )

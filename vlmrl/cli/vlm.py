@@ -25,42 +25,74 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def add_score_command(subparsers: argparse._SubParsersAction) -> None:
     """Add `vlmrl vlm score` (the prompt workbench)."""
-    from vlmrl.config import VlmConfig
-    from vlmrl.rewards.vlm_methods import ClgParams
-
-    vlm_defaults, clg = VlmConfig(), ClgParams()
     parser = subparsers.add_parser(
         "score",
         help="score images against a contrasting goal pair (sim_pos, sim_neg, CLG, normalised)",
         description="Prompt workbench: per image, the similarity to the positive and the negative goal, "
-        "the CLG score alpha*sim_pos - (1-alpha)*sim_neg and its normalised value (paper Eq. 7 and 10).",
+        "the CLG score alpha*sim_pos - (1-alpha)*sim_neg and its normalised value (paper Eq. 7 and 10). "
+        "The model, goals, alpha and window default to those of --config, so the scores are the ones its "
+        "training would see.",
     )
     parser.add_argument(
         "images", nargs="+", metavar="IMAGE", help="image files or folders of images, in order"
     )
     parser.add_argument(
+        "--config",
+        default="vlm_rl",
+        help="config whose vlm section and CLG params are the defaults (a shipped name or a YAML "
+        "file; default vlm_rl)",
+    )
+    parser.add_argument(
         "--model",
-        default=vlm_defaults.model,
-        help=f"model name, folder or checkpoint (default {vlm_defaults.model}, the offline model the configs "
-        "use; OpenCLIP by ARCH/TAG, e.g. ViT-bigG-14/laion2b_s39b_b160k, the paper's)",
+        help="model name, folder or checkpoint (default: the config's vlm.model; OpenCLIP by ARCH/TAG, e.g. "
+        "ViT-bigG-14/laion2b_s39b_b160k, the paper's)",
     )
-    parser.add_argument("--pos", default=vlm_defaults.positive_goal, help="positive language goal")
-    parser.add_argument("--neg", default=vlm_defaults.negative_goal, help="negative language goal")
+    parser.add_argument("--pos", help="positive language goal (default: the config's)")
+    parser.add_argument("--neg", help="negative language goal (default: the config's)")
     parser.add_argument(
-        "--alpha", type=float, default=clg.alpha, help="weight of the positive goal (beta = 1-alpha)"
-    )
-    parser.add_argument(
-        "--theta-min", type=float, default=clg.theta_min, help="normalisation lower threshold"
+        "--alpha", type=float, help="weight of the positive goal, beta = 1-alpha (default: the config's)"
     )
     parser.add_argument(
-        "--theta-max", type=float, default=clg.theta_max, help="normalisation upper threshold"
+        "--theta-min", type=float, help="normalisation lower threshold (default: the config's)"
     )
-    parser.add_argument("--device", default=vlm_defaults.device, help="auto, cpu, cuda or cuda:N")
-    parser.add_argument("--batch", type=int, default=vlm_defaults.batch_size, help="images per encoder batch")
+    parser.add_argument(
+        "--theta-max", type=float, help="normalisation upper threshold (default: the config's)"
+    )
+    parser.add_argument("--device", help="auto, cpu, cuda or cuda:N (default: the config's vlm.device)")
+    parser.add_argument("--batch", type=int, help="images per encoder batch (default: the config's)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.add_argument("--plot", type=Path, metavar="OUT.png", help="draw the scores over the sequence")
     parser.add_argument("--force", action="store_true", help="overwrite an existing --plot file")
     parser.set_defaults(func=run_score)
+
+
+def _fill_from_config(args: argparse.Namespace) -> None:
+    """Take what the command line left out (model, goals, alpha, window, device, batch) from --config."""
+    from vlmrl.config import load_config
+    from vlmrl.core.errors import UserError
+    from vlmrl.rewards import reward_method_from_config
+    from vlmrl.rewards.vlm_methods import ClgParams
+
+    config = load_config(args.config)
+    params = reward_method_from_config(config).params
+    if not isinstance(params, ClgParams):
+        raise UserError(
+            f"config {args.config}: its reward {config.reward.method!r} has no CLG score; give --config "
+            "with reward vlm_rl, vlm_rl_pos or vlm_rl_neg (e.g. vlm_rl)"
+        )
+    defaults = {
+        "model": config.vlm.model,
+        "device": config.vlm.device,
+        "batch": config.vlm.batch_size,
+        "pos": params.positive_goal,
+        "neg": params.negative_goal,
+        "alpha": params.alpha,
+        "theta_min": params.theta_min,
+        "theta_max": params.theta_max,
+    }
+    for key, value in defaults.items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
 
 
 def run_score(args: argparse.Namespace) -> int:
@@ -70,6 +102,7 @@ def run_score(args: argparse.Namespace) -> int:
     from vlmrl.eval.workbench import encode_frames, image_paths, plot_scores, read_rgb, score_goals
     from vlmrl.vlm import load_encoder
 
+    _fill_from_config(args)
     for flag, goal in (("--pos", args.pos), ("--neg", args.neg)):
         if not goal.strip():
             raise UserError(f"{flag} is empty: give the language goal as a sentence")

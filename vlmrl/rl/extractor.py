@@ -58,8 +58,9 @@ class BevStateExtractor(BaseFeaturesExtractor):
         self.waypoint_mlp = nn.Sequential(nn.Linear(n_waypoints, VECTOR_FEATURES), nn.ReLU())
 
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
-        # SB3 has already scaled the uint8 masks to [0, 1] (the BEV is an image space).
-        """Features of a batch: CNN over the BEV masks, concatenated with the state and waypoint MLPs."""
+        """Features of a batch: CNN over the BEV masks, concatenated with the state and waypoint MLPs.
+
+        SB3 has already scaled the uint8 masks to [0, 1] (the BEV is an image space)."""
         bev = observations["bev"]
         with torch.autocast(bev.device.type, dtype=torch.bfloat16, enabled=self.autocast_bf16):
             image = self.bev_head(self.cnn(bev))

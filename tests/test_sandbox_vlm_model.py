@@ -1,5 +1,6 @@
-"""The shipped sandbox VLMs (the configs' model unless a test names another): load offline, unit-norm deterministic embeddings, frozen MiniLM text tower,
-a short training run that lowers the contrastive loss, and the evaluation command."""
+"""The shipped sandbox VLMs (the configs' model unless a test names another): load offline, unit-norm
+deterministic embeddings, frozen MiniLM text tower, a short training run that lowers the contrastive loss,
+and the evaluation command."""
 
 from __future__ import annotations
 

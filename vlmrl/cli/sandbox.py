@@ -222,14 +222,13 @@ def run_calibrate(args: argparse.Namespace) -> int:
     """Derive theta_min / theta_max per goal pair; print them with the config lines to use."""
     from vlmrl.core.errors import UserError
     from vlmrl.maps import load_map
-    from vlmrl.sandbox.calibrate import METHODS, PAPER_PAIR, calibrate, check_goals
+    from vlmrl.sandbox.calibrate import PAPER_PAIR, calibrate, check_goals, check_method
     from vlmrl.sandbox.evaluate import load_goals
     from vlmrl.vlm import load_encoder
 
     if args.rollouts < 1:
         raise UserError(f"--rollouts must be at least 1 (got {args.rollouts})")
-    if args.method not in METHODS:
-        raise UserError(f"--method must be one of {', '.join(METHODS)} (got {args.method!r})")
+    check_method(args.method)
     goals = load_goals(args.goals) if args.goals else [PAPER_PAIR]
     check_goals(goals)
     graph = load_map(args.map)

@@ -35,6 +35,12 @@ def check_goals(goals: list[GoalPair]) -> None:
                 raise UserError(f"goal pair {pair.name!r}: the {role} goal is empty: give a sentence")
 
 
+def check_method(method: str) -> None:
+    """`UserError` for a method whose score this rule does not window."""
+    if method not in METHODS:
+        raise UserError(f"--method must be one of {', '.join(METHODS)} (got {method!r})")
+
+
 def calibrate(
     encoder: Encoder,
     graph,
@@ -52,8 +58,7 @@ def calibrate(
     """
     if n_rollouts < 1:
         raise UserError(f"--rollouts must be at least 1 (got {n_rollouts})")
-    if method not in METHODS:
-        raise UserError(f"--method must be one of {', '.join(METHODS)} (got {method!r})")
+    check_method(method)
     check_goals(goals)
     started = time.perf_counter()
     frames = rollout_frames(graph, n_rollouts, seed, progress)

@@ -20,11 +20,10 @@ if TYPE_CHECKING:
 SANDBOX_NAME = "vlmrl-sandbox"
 SANDBOX_KEY = "vlmrl_sandbox"  # the section of open_clip_config.json that marks a sandbox folder
 WEIGHTS_ROOT = Path(__file__).resolve().parents[1] / "weights"
-FOLLOWERS_NAME = "vlmrl-sandbox-followers"
 SHIPPED_MODELS = {  # name: folder
     SANDBOX_NAME: "sandbox",
     "vlmrl-sandbox-pedestrians": "sandbox_pedestrians",
-    FOLLOWERS_NAME: "sandbox_followers",
+    "vlmrl-sandbox-followers": "sandbox_followers",
 }
 
 

@@ -287,6 +287,30 @@ def test_a_time_budget_ends_the_run_and_is_what_the_progress_bar_counts(tmp_path
     assert saved_timesteps(tmp_path / "run" / "last" / "model.zip") > 40  # updates began at step 36
 
 
+def test_timed_validation_alone_validates_also_after_resume(tmp_path):
+    """`bench learn`'s cadence (train.validate_every=0, validate_every_minutes set) validates in a fresh
+    run and in one continued with --resume after its budget is raised, as its closing line advises."""
+    run_dir = tmp_path / "timed"
+    sets = [*SMALL_SAC, "algo.net_arch=[32,32]", "train.validate_every=0", "train.validation_routes=1"]
+    sets += ["train.validate_every_minutes=0.04", "train.budget_minutes=0.1"]
+    argv = ["train", "--config", "chen_sac", "--steps", "1000000", "--run-dir", str(run_dir), "--no-progress"]
+    assert main([*argv, *(arg for item in sets for arg in ("--set", item))]) == 0
+
+    def validated_steps() -> list[int]:
+        with open(run_dir / "validation.csv") as handle:
+            return [int(row["step"]) for row in csv.DictReader(handle)]
+
+    first = validated_steps()
+    assert first and (run_dir / "best" / "validation.json").is_file()
+    config_file = run_dir / "config.yaml"
+    saved = yaml.safe_load(config_file.read_text())
+    saved["train"]["budget_minutes"] = 0.2
+    config_file.write_text(yaml.safe_dump(saved))
+    assert main(["train", "--run-dir", str(run_dir), "--resume", "--no-progress"]) == 0
+    resumed = validated_steps()
+    assert resumed[: len(first)] == first and len(resumed) > len(first) and resumed[-1] > first[-1]
+
+
 def test_validation_counts_cpu_minutes_only_under_a_cpu_budget_alone():
     from vlmrl.config import TrainConfig
     from vlmrl.rl.training import TrainingClock, time_budgets, validation_clock

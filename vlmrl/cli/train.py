@@ -86,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         run_dir = args.run_dir or default_run_dir(config)
         check_run_dir(run_dir)
     validate = None
-    if config.train.validate_every:
+    if config.train.validate_every or config.train.validate_every_minutes is not None:
         from vlmrl.eval.validation import validator
 
         validate = validator(config)

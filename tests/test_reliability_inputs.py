@@ -4,6 +4,7 @@ with every file left as it was (checked by checksum over the whole temporary fol
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 import subprocess
 import sys
@@ -13,7 +14,7 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
-from vlmrl.cli import build_parser, main
+from vlmrl.cli import main
 from vlmrl.config import load_config
 from vlmrl.maps.generate import town_xodr
 
@@ -206,14 +207,14 @@ def test_class7_maps_route_info_and_bench_maps(workspace, capsys):
     assert code == 0 and '"length_m"' in out
 
 
-def test_class7_vlm_score_defaults_to_the_configs_model_and_window_and_names_openclip(capsys):
-    from vlmrl.cli.vlm import _fill_from_config
-
-    args = build_parser().parse_args(["vlm", "score", "frame.png"])
-    _fill_from_config(args)
-    config = load_config("vlm_rl")
-    assert args.model == config.vlm.model == "vlmrl-sandbox-followers"
-    assert (args.theta_min, args.theta_max) == (
+def test_class7_vlm_score_defaults_to_the_configs_model_and_window_and_names_openclip(capsys, tmp_path):
+    frame = tmp_path / "frame.png"
+    iio.imwrite(frame, np.full((224, 224, 3), 90, dtype=np.uint8))
+    code, out, err = cli(["vlm", "score", str(frame), "--json"], capsys)
+    assert code == 0, err
+    scored, config = json.loads(out), load_config("vlm_rl")
+    assert scored["model"] == config.vlm.model == "vlmrl-sandbox-followers"
+    assert (scored["theta_min"], scored["theta_max"]) == (
         config.reward.params["theta_min"],
         config.reward.params["theta_max"],
     )

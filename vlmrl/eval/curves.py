@@ -18,6 +18,8 @@ TITLES = {
     "metrics/TD": "TD: distance per episode (m)",
     "metrics/CR": "CR: collision rate",
     "metrics/CS": "CS: collision speed (km/h)",
+    "metrics/DCF": "DCF: collisions per km (per episode)",
+    "metrics/TCF": "TCF: collisions per 1,000 steps (per episode)",
     "reward/mean": "mean labelled reward per step",
     "semantic/score_mean": "mean semantic score",
     "train/ent_coef": "SAC temperature (ent_coef)",

@@ -1,6 +1,7 @@
 """Learning curves like the paper's Figs. 6-9: per method a mean line and a ±1 std band over its seeds.
 
-One panel per metric (training AS, RC, TD, CR, CS from progress.csv; validation SR from validation.csv),
+One panel per metric (training AS, RC, TD, CR, CS, DCF, TCF from progress.csv; validation SR from
+validation.csv),
 against env steps or wall-clock minutes. Runs log at their own steps and times, so each run is
 interpolated onto the union of its group's x values, inside its own logged range only (no
 extrapolation); the mean needs one run at an x, the band two.
@@ -19,7 +20,18 @@ from vlmrl.report.runs import Group, Run
 STEPS = "time/total_timesteps"
 ELAPSED = "time/elapsed_s"
 VALIDATION_SR = "validation/SR"
-PANELS = ("metrics/AS", "metrics/RC", "metrics/TD", "metrics/CR", "metrics/CS", VALIDATION_SR)
+# CR counts collisions per episode, so it rises as episodes grow longer; DCF and TCF count them per km and
+# per 1,000 steps, which is how safety shows while skill rises (docs/results).
+PANELS = (
+    "metrics/AS",
+    "metrics/RC",
+    "metrics/TD",
+    VALIDATION_SR,
+    "metrics/CR",
+    "metrics/CS",
+    "metrics/DCF",
+    "metrics/TCF",
+)
 PANEL_TITLES = {
     **TITLES,
     "metrics/RC": "RC: routes completed per episode",
@@ -31,6 +43,8 @@ Y_LABELS = {
     "metrics/TD": "m",
     "metrics/CR": "fraction of episodes",
     "metrics/CS": "km/h",
+    "metrics/DCF": "collisions / km",
+    "metrics/TCF": "collisions / 1,000 steps",
     VALIDATION_SR: "fraction of routes",
 }
 X_LABELS = {"steps": "env steps", "minutes": "wall-clock minutes"}
@@ -83,13 +97,13 @@ def group_curve(group: Group, metric: str, x: str) -> tuple[np.ndarray, np.ndarr
 
 
 def plot_learning_curves(groups: list[Group], x: str, out: Path) -> Path:
-    """A 2 × 3 grid of panels, one line (and band) per group, one legend below them; returns the PNG."""
+    """A 2 × 4 grid of panels, one line (and band) per group, one legend below them; returns the PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    columns = 3
+    columns = 4
     rows = math.ceil(len(PANELS) / columns)
     legend_columns = min(len(groups), 4)
     legend_rows = math.ceil(len(groups) / legend_columns) if groups else 0

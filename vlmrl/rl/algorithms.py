@@ -17,7 +17,7 @@ from stable_baselines3.common.vec_env import VecEnv
 
 from vlmrl.config import ExperimentConfig
 from vlmrl.rl.buffers import LabelledReplayBuffer, LabelledRolloutBuffer
-from vlmrl.rl.extractor import BevStateExtractor, set_autocast_bf16
+from vlmrl.rl.extractor import BevStateExtractor, set_autocast_bf16, use_channels_last
 from vlmrl.rl.labeller import RewardLabeller
 
 
@@ -121,9 +121,10 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
             **common,
         )
         model.ent_coef_learning_rate = sac.ent_coef_learning_rate
+        use_channels_last(model)
         return model
     ppo = algo.ppo
-    return LabelledPPO(
+    model = LabelledPPO(
         learning_rate=DecaySchedule(ppo.learning_rate, ppo.learning_rate_final, algo.lr_schedule_power),
         n_steps=ppo.n_steps,
         batch_size=ppo.batch_size,
@@ -136,6 +137,8 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
         rollout_buffer_class=LabelledRolloutBuffer,
         **common,
     )
+    use_channels_last(model)
+    return model
 
 
 def sac_class(config: ExperimentConfig) -> type[LabelledSAC]:
@@ -153,4 +156,5 @@ def load_model(config: ExperimentConfig, path: str, env: VecEnv, device: str) ->
     cls = sac_class(config) if config.algo.name == "sac" else LabelledPPO
     model = cls.load(path, env=env, device=device)
     set_autocast_bf16(model, config.algo.autocast_bf16)
+    use_channels_last(model)
     return model

@@ -363,7 +363,7 @@ def load_policy_model(model_path: str | Path, algo: str, device: str = "cpu") ->
     against 4 ms on an AVX2 CPU; the weights are fp32 either way)."""
     from stable_baselines3 import PPO, SAC
 
-    from vlmrl.rl.extractor import set_autocast_bf16
+    from vlmrl.rl.extractor import set_autocast_bf16, use_channels_last
     from vlmrl.vlm.torch_encoder import cpu_supports_bf16
 
     try:
@@ -380,6 +380,7 @@ def load_policy_model(model_path: str | Path, algo: str, device: str = "cpu") ->
         ) from None
     if model.device.type == "cpu" and not cpu_supports_bf16():
         set_autocast_bf16(model, False)
+    use_channels_last(model)
     return model
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from gymnasium import spaces
+from stable_baselines3.common.save_util import recursive_getattr
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
@@ -60,8 +61,9 @@ class BevStateExtractor(BaseFeaturesExtractor):
     def forward(self, observations: dict[str, torch.Tensor]) -> torch.Tensor:
         """Features of a batch: CNN over the BEV masks, concatenated with the state and waypoint MLPs.
 
-        SB3 has already scaled the uint8 masks to [0, 1] (the BEV is an image space)."""
-        bev = observations["bev"]
+        SB3 has already scaled the uint8 masks to [0, 1] (the BEV is an image space). The batch goes in
+        channels-last, the layout `use_channels_last` gives the weights."""
+        bev = observations["bev"].contiguous(memory_format=torch.channels_last)
         with torch.autocast(bev.device.type, dtype=torch.bfloat16, enabled=self.autocast_bf16):
             image = self.bev_head(self.cnn(bev))
         state = self.state_mlp(observations["state"].flatten(1))
@@ -78,3 +80,24 @@ def set_autocast_bf16(model, enabled: bool) -> None:
     for module in model.policy.modules():
         if isinstance(module, BevStateExtractor):
             module.autocast_bf16 = enabled
+
+
+def use_channels_last(model) -> None:
+    """Store an SB3 model's BEV convolution weights channels-last, oneDNN's preferred layout (faster CPU CNN
+    passes, measured in docs/results). Called after SB3 has built or loaded the policy: PPO's orthogonal
+    init needs the default layout. Saved checkpoints load as before, into either layout.
+
+    The optimizers' moment tensors follow their weights: a fused Adam steps over raw memory, so moments in
+    another layout (as a checkpoint saved before this layout loads them) give a silently wrong update."""
+    for module in model.policy.modules():
+        if isinstance(module, BevStateExtractor):
+            module.cnn.to(memory_format=torch.channels_last)
+    for name in model._get_torch_save_params()[0]:
+        optimizer = recursive_getattr(model, name)
+        if not isinstance(optimizer, torch.optim.Optimizer):
+            continue
+        for param, state in optimizer.state.items():
+            if param.dim() == 4 and param.is_contiguous(memory_format=torch.channels_last):
+                for key, value in state.items():
+                    if torch.is_tensor(value) and value.shape == param.shape:
+                        state[key] = value.contiguous(memory_format=torch.channels_last)

@@ -121,22 +121,21 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
             **common,
         )
         model.ent_coef_learning_rate = sac.ent_coef_learning_rate
-        use_channels_last(model)
-        return model
-    ppo = algo.ppo
-    model = LabelledPPO(
-        learning_rate=DecaySchedule(ppo.learning_rate, ppo.learning_rate_final, algo.lr_schedule_power),
-        n_steps=ppo.n_steps,
-        batch_size=ppo.batch_size,
-        n_epochs=ppo.n_epochs,
-        gae_lambda=ppo.gae_lambda,
-        clip_range=ppo.clip_range,
-        ent_coef=ppo.ent_coef,
-        vf_coef=ppo.vf_coef,
-        max_grad_norm=ppo.max_grad_norm,
-        rollout_buffer_class=LabelledRolloutBuffer,
-        **common,
-    )
+    else:
+        ppo = algo.ppo
+        model = LabelledPPO(
+            learning_rate=DecaySchedule(ppo.learning_rate, ppo.learning_rate_final, algo.lr_schedule_power),
+            n_steps=ppo.n_steps,
+            batch_size=ppo.batch_size,
+            n_epochs=ppo.n_epochs,
+            gae_lambda=ppo.gae_lambda,
+            clip_range=ppo.clip_range,
+            ent_coef=ppo.ent_coef,
+            vf_coef=ppo.vf_coef,
+            max_grad_norm=ppo.max_grad_norm,
+            rollout_buffer_class=LabelledRolloutBuffer,
+            **common,
+        )
     use_channels_last(model)
     return model
 

@@ -81,6 +81,31 @@ def test_a_step_checkpoint_by_step_or_by_file(run_dir, tmp_path):
     assert checkpoint["which"] == "step 150" and checkpoint["sha256"] == sha256(step_file)
 
 
+def test_failed_episodes_of_a_checkpoint_are_recorded_on_video(run_dir, tmp_path, capsys):
+    """`--video-failures DIR`: an MP4 per failed episode, each from a replay that repeated the evaluated
+    episode, listed in --json; a second eval into the same folder is refused and leaves them as they were."""
+    videos = tmp_path / "videos"
+    argv = ["eval", str(run_dir), *TWO_ROUTES, "--video-failures", str(videos), "--json"]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    failed = [
+        r for r in json.loads((tmp_path / "a" / "eval.json").read_text())["records"] if not r["success"]
+    ]
+    assert failed  # 300 training steps and 120 evaluation steps reach no goal
+    listed = printed["failure_videos"]
+    assert [(v["route_index"], v["termination"]) for v in listed] == [
+        (r["route_index"], r["termination"]) for r in failed
+    ]
+    assert all(v["same_as_evaluated"] and Path(v["video"]).parent == videos for v in listed)
+    before = {path.name: path.read_bytes() for path in videos.iterdir()}
+    assert len(before) == len(failed)
+
+    assert main([*argv, "--out", str(tmp_path / "b")]) == 2
+    assert "exists: pass --force" in capsys.readouterr().err
+    assert {path.name: path.read_bytes() for path in videos.iterdir()} == before
+    assert not (tmp_path / "b").exists()
+
+
 def test_drive_shows_a_trained_checkpoint_driving(run_dir, tmp_path, capsys):
     """`vlmrl drive RUN --video`: the run's map by default, the checkpoint's deterministic actions (the
     same episode as a loop over the env with the loaded model), and a video of it."""

@@ -34,10 +34,13 @@ def fake_runs(tmp_path_factory) -> Path:
     (root / "a_file.txt").write_text("not a folder")
     (root / "done").mkdir()
     (root / "done" / "eval.json").write_text("{}")
+    (root / "videos").mkdir()
+    (root / "videos" / "grid_small_regular_seed0_route0_rep0.mp4").write_bytes(b"a user's video")
     return root
 
 
 NO_OUT = "(no --out)"
+REGULAR_ROUTE_0 = ["--traffic", "regular", "--only-routes", "0"]
 CASES = [
     (["--policy", "wizard"], "unknown policy 'wizard'"),
     (["--policy", "autopilot", "--maps", "no_such_town"], "no_such_town"),
@@ -67,6 +70,9 @@ CASES = [
     (["--policy", "autopilot", "--out", "RUNS/a_file.txt"], "is a file: give a folder"),
     (["--policy", "autopilot", "--out", "RUNS/a_file.txt/sub"], "is a file, not a folder"),
     (["--policy", "autopilot", "--out", "RUNS/done"], "exists: pass --force"),
+    (["--policy", "random", *REGULAR_ROUTE_0, "--video-failures", "RUNS/videos"], "exists: pass --force"),
+    (["--policy", "random", "--video-failures", "RUNS/a_file.txt"], "is a file: give a folder"),
+    (["--policy", "random", "--out", "RUNS/new", "--video-failures", "RUNS/new"], "is the --out folder"),
 ]
 
 
@@ -86,4 +92,7 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(fake_runs, tmp_path, ca
     assert not out.exists()
     assert sorted(p.relative_to(fake_runs) for p in fake_runs.rglob("*")) == before
     assert (fake_runs / "done" / "eval.json").read_text() == "{}"
+    assert (
+        fake_runs / "videos" / "grid_small_regular_seed0_route0_rep0.mp4"
+    ).read_bytes() == b"a user's video"
     assert time.perf_counter() - started < 30

@@ -154,8 +154,7 @@ def run(args: argparse.Namespace) -> int:
 
     from vlmrl.core.state import CollisionKind
     from vlmrl.envs.driving_env import DrivingEnv
-    from vlmrl.envs.video import VideoWriter
-    from vlmrl.render.panel import video_panel
+    from vlmrl.envs.video import VideoWriter, episode_panel
     from vlmrl.worlds import make_env
 
     lights, walkers = args.traffic_lights, args.pedestrians
@@ -205,11 +204,7 @@ def run(args: argparse.Namespace) -> int:
             obs, _, terminated, truncated, info = env.step(act(env, obs))
             done = terminated or truncated
             if writer is not None:
-                writer.add(
-                    video_panel(
-                        obs["bev"], env.vlm_frame(), caption(episode, env, info), bool(info["state"].collided)
-                    )
-                )
+                writer.add(episode_panel(env, obs, info, f"ep {episode}"))
         state = info["state"]
         kind = CollisionKind(int(state.collision_kind))
         episodes.append(
@@ -287,17 +282,3 @@ def policy_actors(policy: str, checkpoint, env):
         pilot = Autopilot()
         return lambda: lambda env, obs: pilot(env)
     return lambda: lambda env, obs: env.action_space.sample()
-
-
-def caption(episode: int, env, info: dict) -> str:
-    """Speed, time and this step's events for the video strip."""
-    state = info["state"]
-    text = (
-        f"ep {episode}  t {env.snapshot.time_s:5.1f}s  {float(state.speed_kmh):4.1f} km/h  "
-        f"route {float(state.route_progress) * 100:3.0f}%  {float(state.distance_driven_m):4.0f} m"
-    )
-    if bool(state.collided):
-        text += "  COLLISION"
-    if "termination" in info:
-        text += f"  end: {info['termination']}"
-    return text

@@ -5,6 +5,7 @@ the config and package versions; byte-identical for the same checkpoint, setting
 timing.json (wall time, jobs) next to it, and prints a table. `--scenarios NAME...|all` drives scenario
 presets' episodes instead of the routes (vlmrl.eval.scenarios): on --maps, else each preset's own town,
 at --traffic, else each preset's own density; eval.json's `scenarios` holds a row per preset.
+`--video-failures DIR` then drives every failed episode again and writes its video there (vlmrl.eval.videos).
 """
 
 from __future__ import annotations
@@ -100,7 +101,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument(
         "--out", type=Path, metavar="DIR", help="output folder (default RUN_DIR/eval for a run folder)"
     )
-    parser.add_argument("--force", action="store_true", help="overwrite an existing eval.json in --out")
+    parser.add_argument(
+        "--video-failures",
+        type=Path,
+        metavar="DIR",
+        help="afterwards, drive each failed episode again and write its MP4 (BEV | VLM frame) into DIR",
+    )
+    parser.add_argument(
+        "--force", action="store_true", help="overwrite an existing eval.json in --out (and videos in DIR)"
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.set_defaults(func=run)
@@ -126,6 +135,14 @@ def check_args(args: argparse.Namespace) -> None:
         scenario_names(args.scenarios)
         if args.routes != "test" or args.only_routes is not None:
             raise UserError("--scenarios drives the presets' own routes: drop --routes / --only-routes")
+    if (
+        args.video_failures is not None
+        and args.out is not None
+        and args.video_failures.resolve() == args.out.resolve()
+    ):
+        raise UserError(
+            f"--video-failures {args.video_failures} is the --out folder: give the videos a folder of their own"
+        )
 
 
 def traffic_list(values: list[str]) -> tuple[str, ...]:
@@ -208,6 +225,16 @@ def run(args: argparse.Namespace) -> int:
         from vlmrl.eval.scenarios import plan_scenario_tasks
 
         tasks, spots = plan_scenario_tasks(scenarios, settings, traffic_given=args.traffic is not None)
+    if args.video_failures is not None:
+        if world != "sim":
+            raise UserError(
+                "--video-failures records on the embedded simulator only; drop it for a CARLA run"
+            )
+        from vlmrl.eval.videos import video_name
+
+        check_output_dir(
+            args.video_failures, "--video-failures", writes={video_name(t) for t in tasks}, force=args.force
+        )
     model = check_policy(policy, settings)
     if checkpoint is not None:
         print(f"vlmrl eval: {checkpoint.which} checkpoint {checkpoint.model_path}", file=sys.stderr)
@@ -224,8 +251,14 @@ def run(args: argparse.Namespace) -> int:
         document = scenario_document(records, settings, spots, policy, described, config)
     timing = timing_document(records, wall_s, args.jobs)
     write_evaluation(out, document, timing)
+    videos = None
+    if args.video_failures is not None:
+        from vlmrl.eval.videos import record_failures
+
+        videos = record_failures(tasks, records, policy, args.video_failures, model, not args.no_progress)
     if args.json:
-        print(json.dumps({"eval_json": str(out / EVAL_FILE), **pick(document), "timing": timing}))
+        shown = {"failure_videos": videos} if videos is not None else {}
+        print(json.dumps({"eval_json": str(out / EVAL_FILE), **pick(document), "timing": timing, **shown}))
     else:
         not_measured = document["driving_score"]["not_measured"]
         counted = tuple(kind for kind, _, _ in COUNT_COLUMNS if kind not in not_measured)
@@ -239,7 +272,17 @@ def run(args: argparse.Namespace) -> int:
             + ("CARLA" if world == "carla" else "the embedded simulator")
         )
         print(f"wrote {out / EVAL_FILE}")
+        if videos is not None:
+            print_videos(videos, args.video_failures)
     return 0
+
+
+def print_videos(videos: list[dict], folder: Path) -> None:
+    """One line per failure video, flagging a replay that did not repeat its evaluated episode."""
+    print(f"{len(videos)} failed episode(s) recorded in {folder}")
+    for video in videos:
+        flag = "" if video["same_as_evaluated"] else "  (the replay differed from the evaluated episode)"
+        print(f"  {video['video']}  {video['termination']}{flag}")
 
 
 def pick(document: dict) -> dict:

@@ -1,4 +1,5 @@
-"""Writing episode videos: .mp4 through OpenCV's FFmpeg backend, .gif through imageio (every 3rd frame)."""
+"""Writing episode videos: .mp4 through OpenCV's FFmpeg backend, .gif through imageio (every 3rd frame);
+`episode_panel` is one frame of them (BEV masks | VLM frame | a caption of speed, time and events)."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import numpy as np
 
 from vlmrl.core.errors import UserError
 from vlmrl.core.files import check_output_file
+from vlmrl.render.panel import video_panel
 
 GIF_STRIDE = 3  # a gif keeps every 3rd frame (5 fps) so that it stays small
 VIDEO_SUFFIXES = (".mp4", ".gif")
@@ -57,3 +59,18 @@ class VideoWriter:
             iio.imwrite(
                 self.path, np.stack(self._gif_frames), duration=1000.0 * GIF_STRIDE / self.fps, loop=0
             )
+
+
+def episode_panel(env, obs: dict, info: dict, label: str) -> np.ndarray:
+    """The video frame of the step just taken: its BEV masks, the env's VLM frame and a caption that
+    starts with `label` (e.g. "ep 0"), red-flagged on a collision."""
+    state = info["state"]
+    text = (
+        f"{label}  t {env.snapshot.time_s:5.1f}s  {float(state.speed_kmh):4.1f} km/h  "
+        f"route {float(state.route_progress) * 100:3.0f}%  {float(state.distance_driven_m):4.0f} m"
+    )
+    if bool(state.collided):
+        text += "  COLLISION"
+    if "termination" in info:
+        text += f"  end: {info['termination']}"
+    return video_panel(obs["bev"], env.vlm_frame(), text, bool(state.collided))

@@ -349,8 +349,9 @@ class EpisodeRunner:
 
         return checkpoint_actor(self.model, self.policy.action_repeat)
 
-    def run(self, task: EpisodeTask) -> RouteEpisode:
-        """Drive one task's episode to its end; its record."""
+    def run(self, task: EpisodeTask, on_step: Callable[[Any, Any, dict], None] | None = None) -> RouteEpisode:
+        """Drive one task's episode to its end; its record. `on_step(env, obs, info)` sees every step
+        (a video of the episode, say); it must not change the env."""
         env = self.env(task)
         where = {"route": (task.start, task.goal)} if task.scenario is None else {"spot": task.route_index}
         obs, _ = env.reset(seed=task.episode_seed, options=where)
@@ -359,6 +360,8 @@ class EpisodeRunner:
         termination = None
         while termination is None:
             obs, _, terminated, truncated, info = env.step(act(env, obs))
+            if on_step is not None:
+                on_step(env, obs, info)
             state = info["state"]
             record.step(state, info.get("red_lights_run", 0))
             if terminated or truncated:

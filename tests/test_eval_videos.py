@@ -1,0 +1,37 @@
+"""Failure videos: only the failed episodes are driven again, each one's MP4 has a frame per step, and a
+replay that does not repeat its evaluated record says so."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+
+from vlmrl.eval.protocol import EvalSettings, PolicySpec, map_routes, plan_tasks, run_tasks
+from vlmrl.eval.videos import record_failures, video_name
+
+
+def frame_count(path: str) -> int:
+    capture = cv2.VideoCapture(path)
+    try:
+        return int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
+    finally:
+        capture.release()
+
+
+def test_only_failures_are_recorded_and_a_differing_replay_is_flagged(tmp_path):
+    settings = EvalSettings(maps=("grid_small",), traffic=("regular",), route_indices=(0, 3), max_steps=40)
+    tasks = plan_tasks(settings, map_routes(settings))
+    policy = PolicySpec("random")
+    records = run_tasks(tasks, policy, progress=False)
+    assert not any(r.success for r in records)  # 40 random steps never reach a goal
+    shown = [dataclasses.replace(records[0], success=True), dataclasses.replace(records[1], steps=41)]
+
+    videos = record_failures(tasks, shown, policy, tmp_path, progress=False)
+
+    (video,) = videos  # the episode shown as a success is not driven again
+    assert video["video"] == str(tmp_path / video_name(tasks[1])) and video["route_index"] == 3
+    assert not video["same_as_evaluated"]  # the replay drove 40 steps, the record says 41
+    assert frame_count(video["video"]) == records[1].steps
+    assert sorted(p.name for p in tmp_path.iterdir()) == [video_name(tasks[1])]
+    assert record_failures(tasks, records, policy, tmp_path / "again", progress=False)[1]["same_as_evaluated"]

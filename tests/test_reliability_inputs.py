@@ -166,6 +166,12 @@ BAD_VALUES = [
     (["train", "--set", "reward.params.theta_min=-inf", "--run-dir", "WORK/run"], "must be a finite number"),
     (["train", "--set", "algo.sac.target_entropy=nan", "--run-dir", "WORK/run"], "should be a finite number"),
     (["train", "--set", "train.budget_minutes=.inf", "--run-dir", "WORK/run"], "train.budget_minutes"),
+    (["train", "--minutes", "0", "--run-dir", "WORK/run"], "--minutes must be a positive number of minutes"),
+    (["train", "--cpu-minutes", "inf", "--run-dir", "WORK/run"], "--cpu-minutes must be a positive number"),
+    (
+        ["train", "--run-dir", "WORK/run", "--resume", "--cpu-minutes", "nan"],
+        "--cpu-minutes must be a positive",
+    ),
     (["train", "--set", "vlm.positive_goal=", "--run-dir", "WORK/run"], "must not be empty"),
     (["train", "--set", "reward.params.negative_goal=' '", "--run-dir", "WORK/run"], "must not be empty"),
     (["train", "--set", "train.device=gpu", "--run-dir", "WORK/run"], "must be auto, cpu"),

@@ -173,6 +173,9 @@ def test_a_spent_time_budget_is_refused_untouched(base_run, tmp_path, capsys):
     assert main(resume_argv(run_dir, 600)) == 2
     line = one_error_line(capsys.readouterr().err)
     assert "has spent its time budget" in line and "train.budget_minutes=0.001" in line, line
+    assert "pass --minutes M with M above" in line, line
+    assert checksums(run_dir) == before
+    assert main([*resume_argv(run_dir, 600), "--minutes", "0.0015"]) == 2  # still spent: still untouched
     assert checksums(run_dir) == before
 
 

@@ -277,19 +277,21 @@ def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_pa
 def test_a_time_budget_ends_the_run_and_is_what_the_progress_bar_counts(tmp_path, capsys):
     # n-step returns through the shared-encoder learner on the way: the real trainer, buffer and update
     sets = [*SMALL_SAC, "algo.sac.learning_starts=20", "algo.sac.n_steps=3", "algo.sac.shared_encoder=true"]
-    sets.append("train.budget_minutes=0.1")
-    argv = ["train", "--config", "chen_sac", "--steps", "1000000", "--run-dir", str(tmp_path / "run")]
+    argv = ["train", "--config", "chen_sac", "--steps", "1000000", "--minutes", "0.1"]
+    argv += ["--run-dir", str(tmp_path / "run")]
     assert main([*argv, *(arg for item in sets for arg in ("--set", item))]) == 0
     err = capsys.readouterr().err
     assert "/0.1 min" in err and " steps " in err
     trainer = json.loads((tmp_path / "run" / "last" / "trainer.json").read_text())
     assert 0.1 <= trainer["clock"]["minutes"] < 0.5
     assert saved_timesteps(tmp_path / "run" / "last" / "model.zip") > 40  # updates began at step 36
+    assert yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["train"]["budget_minutes"] == 0.1
 
 
 def test_timed_validation_alone_validates_also_after_resume(tmp_path):
     """`bench learn`'s cadence (train.validate_every=0, validate_every_minutes set) validates in a fresh
-    run and in one continued with --resume after its budget is raised, as its closing line advises."""
+    run and in one continued with --resume --minutes M after its budget is spent, as the refusal advises;
+    the run's config.yaml keeps the new budget."""
     run_dir = tmp_path / "timed"
     sets = [*SMALL_SAC, "algo.net_arch=[32,32]", "train.validate_every=0", "train.validation_routes=1"]
     sets += ["train.validate_every_minutes=0.04", "train.budget_minutes=0.1"]
@@ -302,13 +304,12 @@ def test_timed_validation_alone_validates_also_after_resume(tmp_path):
 
     first = validated_steps()
     assert first and (run_dir / "best" / "validation.json").is_file()
-    config_file = run_dir / "config.yaml"
-    saved = yaml.safe_load(config_file.read_text())
-    saved["train"]["budget_minutes"] = 0.2
-    config_file.write_text(yaml.safe_dump(saved))
-    assert main(["train", "--run-dir", str(run_dir), "--resume", "--no-progress"]) == 0
+    resume = ["train", "--run-dir", str(run_dir), "--resume", "--no-progress"]
+    assert main(resume) == 2  # the budget is spent
+    assert main([*resume, "--minutes", "0.2"]) == 0
     resumed = validated_steps()
     assert resumed[: len(first)] == first and len(resumed) > len(first) and resumed[-1] > first[-1]
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["budget_minutes"] == 0.2
 
 
 def test_validation_counts_cpu_minutes_only_under_a_cpu_budget_alone():

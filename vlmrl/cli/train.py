@@ -8,6 +8,8 @@ import signal
 import sys
 from pathlib import Path
 
+from vlmrl.core.errors import UserError
+
 DEFAULT_CONFIG = "vlm_rl"
 
 
@@ -25,11 +27,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--set", dest="sets", action="append", default=[], metavar="KEY=VALUE", help="override a config key"
     )
     parser.add_argument("--steps", type=int, help="total env steps (train.total_steps)")
+    parser.add_argument(
+        "--minutes",
+        type=float,
+        metavar="M",
+        help="wall-clock training budget in minutes (train.budget_minutes)",
+    )
+    parser.add_argument(
+        "--cpu-minutes",
+        type=float,
+        metavar="M",
+        help="process CPU-time training budget in minutes (train.budget_cpu_minutes)",
+    )
     parser.add_argument("--seed", type=int, help="random seed")
     parser.add_argument("--n-envs", type=int, help="parallel environments (subprocesses when > 1)")
     parser.add_argument("--run-dir", type=Path, help="run folder (default: runs/<config>-<time>)")
     parser.add_argument(
-        "--resume", action="store_true", help="continue the run in --run-dir (replay buffer too)"
+        "--resume",
+        action="store_true",
+        help="continue the run in --run-dir (replay buffer too); --steps, --minutes and --cpu-minutes "
+        "then replace its totals",
     )
     parser.add_argument(
         "--profile", choices=("cpu", "gpu"), help="update-work sizing (default: gpu with CUDA, else cpu)"
@@ -41,7 +58,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Resolve the config, check everything, train, print the closing summary; the exit code (130 or 143
     after SIGINT or SIGTERM, 3 when a world lost its server)."""
-    from vlmrl.core.errors import UserError, WorldConnectionLost
+    from vlmrl.core.errors import WorldConnectionLost
 
     if args.list:
         print_config_list()
@@ -50,6 +67,7 @@ def run(args: argparse.Namespace) -> int:
         value = getattr(args, name)
         if value is not None and value < 1:
             raise UserError(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+    budgets = budget_overrides(args)
     from vlmrl.rl.checkpoints import check_resume, last_model
     from vlmrl.rl.profiles import refit_to_this_machine
     from vlmrl.rl.training import Trainer, check_run_dir, default_run_dir, resolve_config
@@ -71,9 +89,10 @@ def run(args: argparse.Namespace) -> int:
         ]
         if extra:
             raise UserError(
-                f"--resume continues the saved config; drop {', '.join(extra)} (only --steps may change)"
+                f"--resume continues the saved config; drop {', '.join(extra)} "
+                "(only --steps, --minutes and --cpu-minutes may change)"
             )
-        resume = check_resume(args.run_dir, args.steps)
+        resume = check_resume(args.run_dir, args.steps, budgets)
         config = resume.config
         note = refit_to_this_machine(config)
         if note:
@@ -81,7 +100,12 @@ def run(args: argparse.Namespace) -> int:
         run_dir = args.run_dir
     else:
         config = resolve_config(
-            args.config or DEFAULT_CONFIG, args.sets, args.profile, args.steps, args.seed, args.n_envs
+            args.config or DEFAULT_CONFIG,
+            [*(args.sets or []), *budgets],
+            args.profile,
+            args.steps,
+            args.seed,
+            args.n_envs,
         )
         run_dir = args.run_dir or default_run_dir(config)
         check_run_dir(run_dir)
@@ -130,6 +154,22 @@ def run(args: argparse.Namespace) -> int:
         )
         return 128 + (summary.stop_signal or signal.SIGINT)
     return 0
+
+
+def budget_overrides(args: argparse.Namespace) -> list[str]:
+    """`--minutes` and `--cpu-minutes` as config overrides (train.budget_minutes, train.budget_cpu_minutes);
+    UserError for a budget that is not a positive, finite number of minutes."""
+    overrides = []
+    for flag, value, key in (
+        ("--minutes", args.minutes, "train.budget_minutes"),
+        ("--cpu-minutes", args.cpu_minutes, "train.budget_cpu_minutes"),
+    ):
+        if value is None:
+            continue
+        if not (math.isfinite(value) and value > 0):
+            raise UserError(f"{flag} must be a positive number of minutes, got {value:g}")
+        overrides.append(f"{key}={value!r}")
+    return overrides
 
 
 def print_config_list() -> None:

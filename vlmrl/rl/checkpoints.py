@@ -227,17 +227,20 @@ class ResumePoint:
     cpu_minutes: float
 
 
-def check_resume(run_dir: Path, total_steps: int | None = None) -> ResumePoint:
+def check_resume(
+    run_dir: Path, total_steps: int | None = None, budgets: list[str] | None = None
+) -> ResumePoint:
     """Every file `--resume` reads, checked before anything is written (only a folder swap that a crash
     cut is undone), and that there is training left to do; one UserError naming what is wrong otherwise.
-    `total_steps` is --steps, which replaces the saved train.total_steps."""
+    `total_steps` is --steps, which replaces the saved train.total_steps, and `budgets` the overrides of
+    --minutes / --cpu-minutes ("train.budget_minutes=M"), which replace the saved time budgets."""
     last = run_dir / LAST_DIR
     recover_folder(last)
     if not (last / MODEL_FILE).is_file():
         raise UserError(f"nothing to resume in {run_dir}: it has no {LAST_DIR}/{MODEL_FILE} checkpoint")
     try:
         steps_flag = [f"train.total_steps={total_steps}"] if total_steps is not None else []
-        config = load_config(str(run_dir / CONFIG_FILE), steps_flag)
+        config = load_config(str(run_dir / CONFIG_FILE), [*steps_flag, *(budgets or [])])
     except UserError as exc:
         raise _cannot_resume(run_dir, CONFIG_FILE, str(exc)) from None
     try:
@@ -327,9 +330,10 @@ def _check_work_left(
             f"pass --steps N with N above {steps} to train on"
         )
     spent = minutes if reached == "train.budget_minutes" else cpu_minutes
+    flag = "--minutes" if reached == "train.budget_minutes" else "--cpu-minutes"
     raise UserError(
         f"run {run_dir} has spent its time budget ({spent:.2f} minutes of {reached}={_budget(config, reached):g}): "
-        f"it is finished; raise {reached} in its {CONFIG_FILE} to train on"
+        f"pass {flag} M with M above {spent:.2f} to train on"
     )
 
 

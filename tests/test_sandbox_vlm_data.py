@@ -18,7 +18,7 @@ from vlmrl.sandbox.captions import (
     expand,
     normalise,
 )
-from vlmrl.sandbox.evaluate import load_goals, roc_auc
+from vlmrl.sandbox.evaluate import last_second_by_speed, load_goals, roc_auc
 from vlmrl.sandbox.scenes import (
     EGO_HALF_LENGTH_M,
     FOLLOW_GAP_M,
@@ -308,6 +308,25 @@ def test_pedestrian_captions_follow_ground_truth():
     vehicle_crash = fitting(Situation.COLLISION_REAR) | fitting(Situation.CLEAR)
     assert not hit & vehicle_crash and not vehicle_crash & {t for t in texts if "pedestrian" in t}
     assert "two cars have crashed into each other" not in hit
+
+
+def test_last_second_auc_is_split_by_the_ego_speed_of_each_frame():
+    """Slow last-second frames that look like danger and fast ones that look like close traffic give AUC 1
+    and 0 in their bands; a band without frames has none."""
+    positive, negative = np.array([1.0, 0.0]), np.array([0.0, 1.0])
+    danger, calm = np.array([0.0, 1.0]), np.array([1.0, 0.0])
+    sets = {
+        "last_second": np.stack([danger, danger, calm, calm, calm]),
+        "close_traffic": np.stack([0.9 * calm + 0.1 * danger] * 3),
+    }
+    speeds_kmh = np.array([10.0, 29.9, 55.0, 80.0, 120.0])
+    bands = last_second_by_speed(sets, speeds_kmh, positive, negative)
+    assert [(b["speed_kmh"], b["frames"], b["auc"]) for b in bands] == [
+        ([0.0, 30.0], 2, 1.0),
+        ([30.0, 50.0], 0, None),
+        ([50.0, 70.0], 1, 0.0),
+        ([70.0, None], 2, 0.0),
+    ]
 
 
 def test_pedestrian_aucs_rank_a_hit_walker_above_a_crossing_one():

@@ -167,6 +167,12 @@ def test_eval_rollouts_score_real_crashes_and_close_autopilot_traffic(capsys):
     paper = result["pairs"][0]
     for key in ("auc_vs_close_traffic", "auc_imminent_vs_close_traffic", "auc_last_second_vs_close_traffic"):
         assert key in paper["rollouts"]
+    bands = paper["rollouts"]["last_second_by_ego_speed"]
+    assert [b["speed_kmh"] for b in bands] == [[0, 30], [30, 50], [50, 70], [70, None]]
+    assert sum(b["frames"] for b in bands) == result["rollout_frames"]["last_second"]
+    no_close_traffic = result["rollout_frames"]["close_traffic"] == 0
+    for band in bands:  # a band's AUC exists exactly when it and close traffic hold frames
+        assert (band["auc"] is None) == (band["frames"] == 0 or no_close_traffic)
     for kind, (low, mid, high) in paper["rollout_clg_percentiles"].items():
         assert -1.0 <= low <= mid <= high <= 1.0, kind  # half a difference of two cosines
     assert paper["rollout_clg_percentiles"]["collision"][1] < paper["rollout_clg_percentiles"]["clear"][1]

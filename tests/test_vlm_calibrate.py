@@ -12,6 +12,7 @@ from vlmrl.config import load_config
 from vlmrl.core.vocabulary import NEGATIVE_GOAL, POSITIVE_GOAL
 from vlmrl.rewards import reward_method_from_config
 from vlmrl.sandbox import calibrate as calibrate_module
+from vlmrl.sandbox.evaluate import Rollouts
 
 SMALL = ["vlm", "calibrate", "--model", "vlmrl-sandbox", "--map", "grid_small", "--rollouts", "4"]
 SMALL += ["--seed", "1", "--device", "cpu"]
@@ -116,7 +117,7 @@ def _frames(**red: int) -> dict[str, np.ndarray]:
 )
 def test_empty_window_or_missing_frames_is_one_line(frames, message, monkeypatch, capsys):
     monkeypatch.setattr(vlmrl.vlm, "load_encoder", lambda *a, **k: _StubEncoder())
-    monkeypatch.setattr(calibrate_module, "rollout_frames", lambda *a, **k: frames)
+    monkeypatch.setattr(calibrate_module, "rollout_frames", lambda *a, **k: Rollouts(frames, np.zeros(0)))
     argv = ["vlm", "calibrate", "--model", "stub", "--rollouts", "2"]
     assert main(argv) == 2 and main([*argv, "--json"]) == 2
     out, err = capsys.readouterr()
@@ -127,7 +128,7 @@ def test_empty_window_or_missing_frames_is_one_line(frames, message, monkeypatch
 def test_stub_window_is_exact(monkeypatch, capsys):
     monkeypatch.setattr(vlmrl.vlm, "load_encoder", lambda *a, **k: _StubEncoder())
     frames = _frames(collision=200, imminent=150, close_traffic=10, clear=0)
-    monkeypatch.setattr(calibrate_module, "rollout_frames", lambda *a, **k: frames)
+    monkeypatch.setattr(calibrate_module, "rollout_frames", lambda *a, **k: Rollouts(frames, np.zeros(0)))
     assert main(["vlm", "calibrate", "--model", "stub", "--json"]) == 0
     (pair,) = json.loads(capsys.readouterr().out)["pairs"]
     angle = np.array([200, 10]) / 255 * np.pi / 2
@@ -140,7 +141,7 @@ def test_ablation_window_is_on_its_own_score(method, alpha, monkeypatch, capsys)
     """`--method vlm_rl_pos` windows sim(pos) alone, `vlm_rl_neg` -sim(neg) alone (their configs' scores)."""
     monkeypatch.setattr(vlmrl.vlm, "load_encoder", lambda *a, **k: _StubEncoder())
     frames = _frames(collision=200, imminent=150, close_traffic=10, clear=0)
-    monkeypatch.setattr(calibrate_module, "rollout_frames", lambda *a, **k: frames)
+    monkeypatch.setattr(calibrate_module, "rollout_frames", lambda *a, **k: Rollouts(frames, np.zeros(0)))
     assert main(["vlm", "calibrate", "--model", "stub", "--method", method, "--json"]) == 0
     result = json.loads(capsys.readouterr().out)
     assert (result["method"], result["alpha"]) == (method, alpha)

@@ -215,6 +215,12 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"CLG score 0.5 (sim_pos - sim_neg) of pair {first['name']!r}, 5th / 50th / 95th percentile:")
         for kind, (low, mid, high) in first["rollout_clg_percentiles"].items():
             print(f"  {kind.replace('_', ' '):<14} {low:+.3f} {mid:+.3f} {high:+.3f}")
+        print(f"last second vs close traffic by the ego's speed, pair {first['name']!r}:")
+        for band in first["rollouts"]["last_second_by_ego_speed"]:
+            low, high = band["speed_kmh"]
+            where = f"{low:.0f}-{high:.0f} km/h" if high is not None else f"{low:.0f}+ km/h"
+            auc = "-" if band["auc"] is None else f"{band['auc']:.3f}"
+            print(f"  {where:<11} AUC {auc:>5} ({band['frames']} frames)")
     return 0
 
 

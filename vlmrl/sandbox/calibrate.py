@@ -61,7 +61,7 @@ def calibrate(
     check_method(method)
     check_goals(goals)
     started = time.perf_counter()
-    frames = rollout_frames(graph, n_rollouts, seed, progress)
+    frames = rollout_frames(graph, n_rollouts, seed, progress).frames
     counts = {kind: len(frames[kind]) for kind in KINDS}
     episodes = ROLLOUT_EPISODES_PER_CRASH * n_rollouts
     for kind, what in (("collision", "vehicle collision"), ("close_traffic", "close-traffic frame")):

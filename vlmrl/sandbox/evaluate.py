@@ -18,6 +18,7 @@ against clear road and against sidewalk walkers, and for a walker about to be hi
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,6 +41,8 @@ ROLLOUT_CAP = 300
 HARMLESS_ROLLOUT_KINDS = ("clear", "safe_traffic", "close_traffic")
 IMMINENT_STEPS = 3  # rollout frames before a crash that count as imminent (0.07-0.2 s at 15 Hz)
 LAST_SECOND_STEPS = 15  # rollout frames of the last second before a crash (imminent ones included)
+# Ego-speed bands (km/h) of the last-second frames' AUC: the first one holds the speeds VLM-RL drives at.
+LAST_SECOND_SPEED_BANDS_KMH = ((0.0, 30.0), (30.0, 50.0), (50.0, 70.0), (70.0, math.inf))
 PEDESTRIAN_SHARE = 0.1  # frames of each pedestrian situation, as a share of the rendered frames
 PEDESTRIAN_STREAM = 14  # the pedestrian frames' seed stream: (seed, PEDESTRIAN_STREAM)
 PEDESTRIAN_SETS = {
@@ -139,12 +142,21 @@ def pedestrian_frames(
     return np.stack(rendered), np.array([int(s) for s in situations])
 
 
-def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -> dict[str, np.ndarray]:
+@dataclass(frozen=True)
+class Rollouts:
+    """Rollout frames by kind, uint8 (N, 224, 224, 3) each, and the ego's speed in every last-second frame."""
+
+    frames: dict[str, np.ndarray]
+    last_second_speed_kmh: np.ndarray  # float (N_last_second,), km/h
+
+
+def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -> Rollouts:
     """Frames of real simulator episodes in dense traffic whose ego turns reckless (the autopilot's steering
     at full throttle) after a random delay: the collision step, the 3 steps before it (imminent), the 15
     before it (last second), and every 5th step with no crash in the next 3 s and no vehicle within 30 m (clear), the nearest 10-25 m
     away (safe traffic) or, while the autopilot still drives, 3-10 m away (close traffic: oncoming cars,
-    waiting beside crossing traffic); the three harmless kinds capped at 300 frames each."""
+    waiting beside crossing traffic); the three harmless kinds capped at 300 frames each. The ego's speed
+    in each last-second frame comes with them: how fast the crashes are decides what a frame can show."""
     from vlmrl.core.state import CollisionKind, Termination
     from vlmrl.envs.autopilot import Autopilot
     from vlmrl.envs.driving_env import DrivingEnv
@@ -152,6 +164,7 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
 
     env = DrivingEnv(SimWorld(graph, seed=seed), traffic="dense", seed=seed)
     pilot, rng = Autopilot(), np.random.default_rng(seed)
+    last_second_speed_kmh: list[float] = []
     kept: dict[str, list[np.ndarray]] = {
         "collision": [],
         "imminent": [],
@@ -167,6 +180,7 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
         env.reset(seed=seed * 100_000 + episode)
         reckless_from = int(rng.integers(30, 200))
         recent: list[np.ndarray] = []
+        recent_speed_kmh: list[float] = []
         candidates: list[tuple[int, str, np.ndarray]] = []
         crash_step = None
         for step in range(ROLLOUT_MAX_STEPS):
@@ -184,10 +198,12 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
                     kept["collision"].append(frame)
                     kept["imminent"].extend(recent[-IMMINENT_STEPS:])
                     kept["last_second"].extend(recent)
+                    last_second_speed_kmh.extend(recent_speed_kmh)
                     crash_step = step
                     bar.update(1)
                 break
             recent = (recent + [frame])[-LAST_SECOND_STEPS:]
+            recent_speed_kmh = (recent_speed_kmh + [float(state.speed_kmh)])[-LAST_SECOND_STEPS:]
             if step % 5 == 0:
                 snap = env.snapshot
                 offsets = np.asarray(snap.actor_xy, dtype=np.float64) - np.asarray(snap.ego_xy)
@@ -207,7 +223,7 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
         if kind in HARMLESS_ROLLOUT_KINDS and len(frames) > ROLLOUT_CAP:
             frames = [frames[i] for i in rng.choice(len(frames), ROLLOUT_CAP, replace=False)]
         out[kind] = np.stack(frames) if frames else np.zeros((0, 224, 224, 3), np.uint8)
-    return out
+    return Rollouts(out, np.array(last_second_speed_kmh, np.float64))
 
 
 def evaluate(
@@ -238,7 +254,9 @@ def evaluate(
     rollout_sets = {}
     if rollout_collisions:
         rollouts = rollout_frames(graph, rollout_collisions, seed, progress)
-        rollout_sets = {kind: encoder.encode_images(f) if len(f) else None for kind, f in rollouts.items()}
+        rollout_sets = {
+            kind: encoder.encode_images(f) if len(f) else None for kind, f in rollouts.frames.items()
+        }
     results = []
     for pair in goals:
         positive, negative = encoder.encode_text([pair.positive, pair.negative])
@@ -247,6 +265,9 @@ def evaluate(
         row["pedestrians"] = pedestrian_aucs(walker_sets, positive, negative)
         if rollout_sets:
             row["rollouts"] = _danger_aucs(rollout_sets, positive, negative)
+            row["rollouts"]["last_second_by_ego_speed"] = last_second_by_speed(
+                rollout_sets, rollouts.last_second_speed_kmh, positive, negative
+            )
             row["rollout_clg_percentiles"] = _clg_percentiles(rollout_sets, positive, negative)
         results.append(row)
     summary = {
@@ -285,6 +306,27 @@ def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negat
         "auc_imminent_vs_close_traffic": auc("imminent", "close_traffic"),
         "auc_last_second_vs_close_traffic": auc("last_second", "close_traffic"),
     }
+
+
+def last_second_by_speed(
+    sets: dict[str, np.ndarray | None], speed_kmh: np.ndarray, positive: np.ndarray, negative: np.ndarray
+) -> list[dict]:
+    """Last-second vs close-traffic AUC per band of the ego's speed (LAST_SECOND_SPEED_BANDS_KMH): a frame
+    shows 21 m ahead, so a second before a fast crash the other car is often not in it yet. Per band its
+    [low, high) km/h (high None for no bound), frame count and AUC (None without frames on either side)."""
+    last, close = sets.get("last_second"), sets.get("close_traffic")
+    rows = []
+    for low, high in LAST_SECOND_SPEED_BANDS_KMH:
+        in_band = (speed_kmh >= low) & (speed_kmh < high)
+        auc = None
+        if last is not None and close is not None and in_band.any():
+            auc = separation_auc(
+                last[in_band] @ negative - last[in_band] @ positive, close @ negative - close @ positive
+            )
+        rows.append(
+            {"speed_kmh": [low, None if math.isinf(high) else high], "frames": int(in_band.sum()), "auc": auc}
+        )
+    return rows
 
 
 def pedestrian_aucs(sets: dict[str, np.ndarray], positive: np.ndarray, negative: np.ndarray) -> dict:

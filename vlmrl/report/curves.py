@@ -14,7 +14,6 @@ from pathlib import Path
 
 import numpy as np
 
-from vlmrl.eval.curves import TITLES
 from vlmrl.report.runs import Group, Run
 
 STEPS = "time/total_timesteps"
@@ -33,9 +32,14 @@ PANELS = (
     "metrics/TCF",
 )
 PANEL_TITLES = {
-    **TITLES,
+    "metrics/AS": "AS: average speed (km/h)",
     "metrics/RC": "RC: routes completed per episode",
+    "metrics/TD": "TD: distance per episode (m)",
     VALIDATION_SR: "SR on validation routes",
+    "metrics/CR": "CR: collision rate",
+    "metrics/CS": "CS: collision speed (km/h)",
+    "metrics/DCF": "DCF: collisions per km (per episode)",
+    "metrics/TCF": "TCF: collisions per 1,000 steps (per episode)",
 }
 Y_LABELS = {
     "metrics/AS": "km/h",

@@ -21,7 +21,6 @@ import numpy as np
 
 from vlmrl.config import ExperimentConfig, load_config
 from vlmrl.core.errors import UserError
-from vlmrl.eval.curves import read_progress
 from vlmrl.rl.training import CONFIG_FILE, VALIDATION_FILE
 
 PROGRESS_FILE = "progress.csv"
@@ -146,8 +145,7 @@ def load_run(path: Path) -> Run:
         raise UserError(f"run {path}: its config.yaml does not validate: {exc}") from None
     run = Run(path=path, config=config)
     if (path / PROGRESS_FILE).is_file():
-        progress = read_progress(path)
-        run.progress = progress if progress else None
+        run.progress = read_csv_columns(path / PROGRESS_FILE)
     if (path / VALIDATION_FILE).is_file():
         run.validation = read_csv_columns(path / VALIDATION_FILE)
     if run.eval_path.is_file():

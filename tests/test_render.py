@@ -146,6 +146,26 @@ def test_colourised_bev_and_video_panel_shapes(straight):
     assert panel.shape[1] == 448 and panel.shape[0] > 224
 
 
+def test_a_long_caption_wraps_onto_two_lines_instead_of_running_off_the_panel(straight):
+    masks = BevRenderer(straight).render(
+        np.array([50.0, 1.75]),
+        0.0,
+        box_corners(np.array([50.0, 1.75]), 0.0, EGO_EXTENT)[0],
+        np.zeros((0, 2)),
+        [np.zeros((0, 4, 2))] * 4,
+    )
+    frame = np.zeros((224, 224, 3), np.uint8)
+    short = video_panel(masks, frame, "ep 0  t  3.0s")[224:]
+    long = video_panel(
+        masks, frame, "ep 0  t  79.2s  7.4 km/h  route  99%   494 m  COLLISION  end: collision"
+    )[224:]
+    short_rows = np.flatnonzero((short.max(axis=2) > 128).any(axis=1))
+    long_rows = np.flatnonzero((long.max(axis=2) > 128).any(axis=1))
+    assert short_rows.min() > 10  # one line, baseline 24
+    assert long_rows.min() < 10 and long_rows.max() > 24  # two lines, baselines 15 and 31
+    assert not (long[:, -4:].max(axis=2) > 128).any()  # nothing runs off the right edge
+
+
 def test_town02_static_layers_have_roads_and_broken_centre_lines():
     graph = load_map(shared_map_path("Town02"))
     layers = static_layers(graph, BEV_SPEC.pixels_per_m)

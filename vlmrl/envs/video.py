@@ -65,9 +65,9 @@ def episode_panel(env, obs: dict, info: dict, label: str) -> np.ndarray:
     """The video frame of the step just taken: its BEV masks, the env's VLM frame and a caption that
     starts with `label` (e.g. "ep 0"), red-flagged on a collision."""
     state = info["state"]
-    text = (
-        f"{label}  t {env.snapshot.time_s:5.1f}s  {float(state.speed_kmh):4.1f} km/h  "
-        f"route {float(state.route_progress) * 100:3.0f}%  {float(state.distance_driven_m):4.0f} m"
+    text = (  # fields apart by two spaces, which is where a long caption wraps
+        f"{label}  t {env.snapshot.time_s:.1f}s  {float(state.speed_kmh):.1f} km/h  "
+        f"route {float(state.route_progress) * 100:.0f}%  {float(state.distance_driven_m):.0f} m"
     )
     if bool(state.collided):
         text += "  COLLISION"

@@ -44,5 +44,21 @@ def video_panel(bev: np.ndarray, frame: np.ndarray, caption: str, alert: bool = 
     top = np.concatenate([masks, frame], axis=1)
     strip = np.zeros((CAPTION_PX, top.shape[1], 3), np.uint8)
     strip[:] = (120, 20, 20) if alert else (16, 16, 16)
-    cv2.putText(strip, caption, (6, 24), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (240, 240, 240), 1, cv2.LINE_AA)
+    for text, y, scale in _caption_lines(caption, top.shape[1] - 12):
+        cv2.putText(strip, text, (6, y), cv2.FONT_HERSHEY_SIMPLEX, scale, (240, 240, 240), 1, cv2.LINE_AA)
     return np.concatenate([top, strip], axis=0)
+
+
+def _caption_lines(caption: str, width_px: int) -> list[tuple[str, int, float]]:
+    """(text, baseline y, font scale) per line: one line if the caption fits `width_px`, else two smaller
+    ones split at the double space nearest its middle, so that the end of a long caption (the collision,
+    how the episode ended) is not cut off."""
+    if cv2.getTextSize(caption, cv2.FONT_HERSHEY_SIMPLEX, 0.5, 1)[0][0] <= width_px:
+        return [(caption, 24, 0.5)]
+    parts = caption.split("  ")
+    cut = min(
+        range(1, len(parts)), key=lambda i: abs(len("  ".join(parts[:i])) - len(caption) / 2), default=0
+    )
+    if cut == 0:
+        return [(caption, 24, 0.5)]
+    return [("  ".join(parts[:cut]), 15, 0.42), ("  ".join(parts[cut:]), 31, 0.42)]

@@ -40,6 +40,13 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv,
     assert not run_dir.exists()
 
 
+def test_an_earlier_result_in_the_folder_is_refused_untouched(tmp_path, capsys):
+    (tmp_path / "bench_learn.json").write_text("{}")
+    assert main(["bench", "learn", "--minutes", "1", "--run-dir", str(tmp_path), "--json"]) == 2
+    assert "bench_learn.json exists" in capsys.readouterr().err
+    assert (tmp_path / "bench_learn.json").read_text() == "{}" and len(list(tmp_path.iterdir())) == 1
+
+
 def test_reference_minutes_scale_a_cpu_budget_by_the_cpu_rate_and_a_wall_budget_by_the_wall_rate():
     from vlmrl.bench.learn import REFERENCE_UPDATES_PER_S, reference_minutes
 
@@ -66,6 +73,7 @@ def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
     assert set(run["minutes_to_validation_sr"]) == {"0.5", "0.8", "0.9"}
     speed = result["machine_speed"]
     assert speed["sac_updates_per_second"] > 0 and speed["sac_updates_per_cpu_second"] > 0
+    assert json.loads((tmp_path / "bench_learn.json").read_text()) == result  # kept beside the runs
     # The test episodes are also the run's eval/eval.json, where `vlmrl report` looks for them.
     document = json.loads((tmp_path / "0-chen_sac" / "eval" / "eval.json").read_text())
     assert document["overall"]["SR"] == pytest.approx(run["test"]["SR"])

@@ -12,6 +12,8 @@ with the budget the same work would take on the development machine.
 pinned to one core (its learner, labeller and env share that core), so both get the same machine. A
 single run uses both cores (learner and labeller on separate ones), so its minutes buy about twice a
 `--vs` run's work. The run folders stay: an interrupted run continues with `vlmrl train --resume`.
+`RESULT_FILE` in the `--run-dir` folder holds the machine figures and `reference_minutes` from the start on
+(an interrupted run keeps them) and the whole JSON once the command ends.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ MAX_STEPS = 100_000_000  # the budget ends the run, not the step count
 # 1,294 env steps/s; three runs gave 8.81, 8.61 and 8.80 updates/s). The update is the bottleneck of
 # CPU training, so `reference_minutes` scales the budget by this machine's update rate against it.
 REFERENCE_UPDATES_PER_S = 8.7
+RESULT_FILE = "bench_learn.json"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -83,21 +86,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if any(s < 0 for s in args.test_seeds):
         raise UserError(f"--test-seeds must be >= 0, got {args.test_seeds}")
     root = args.run_dir or Path("runs") / time.strftime("bench-learn-%Y%m%d-%H%M%S")
-    check_output_dir(root, "--run-dir")
+    check_output_dir(root, "--run-dir", writes=(RESULT_FILE,))
     names = [args.config] if args.vs is None else [args.config, args.vs]
     if args.vs_sets and args.vs is None:
         raise UserError("--vs-set changes the --vs run: name it with --vs CONFIG")
     jobs = [_job(args, name, root, every, index) for index, name in enumerate(names)]
     for job in jobs:
         _check(job)  # every input, both configs, before any training starts
+    from vlmrl.experiment.runfiles import write_json
+
     result: dict[str, Any] = {"machine_speed": machine_speed(), "budget": _budget(args, every)}
+    result["reference_minutes"] = reference_minutes(budget, result["budget"]["kind"], result["machine_speed"])
+    write_json(root / RESULT_FILE, result)
     if len(jobs) == 1:
         result["runs"] = [learn(jobs[0])]
     else:
         result["sharing"] = "each run in its own process pinned to one core"
         with ProcessPoolExecutor(len(jobs), mp_context=get_context("spawn")) as pool:
             result["runs"] = list(pool.map(learn, jobs))
-    result["reference_minutes"] = reference_minutes(budget, result["budget"]["kind"], result["machine_speed"])
+    write_json(root / RESULT_FILE, result)
     return result
 
 

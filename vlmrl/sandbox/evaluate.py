@@ -315,14 +315,15 @@ def last_second_by_speed(
     shows 21 m ahead, so a second before a fast crash the other car is often not in it yet. Per band its
     [low, high) km/h (high None for no bound), frame count and AUC (None without frames on either side)."""
     last, close = sets.get("last_second"), sets.get("close_traffic")
+    scored = last is not None and close is not None
+    last_danger = last @ negative - last @ positive if scored else None
+    close_danger = close @ negative - close @ positive if scored else None
     rows = []
     for low, high in LAST_SECOND_SPEED_BANDS_KMH:
         in_band = (speed_kmh >= low) & (speed_kmh < high)
         auc = None
-        if last is not None and close is not None and in_band.any():
-            auc = separation_auc(
-                last[in_band] @ negative - last[in_band] @ positive, close @ negative - close @ positive
-            )
+        if scored and in_band.any():
+            auc = separation_auc(last_danger[in_band], close_danger)
         rows.append(
             {"speed_kmh": [low, None if math.isinf(high) else high], "frames": int(in_band.sum()), "auc": auc}
         )

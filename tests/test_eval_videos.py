@@ -1,12 +1,15 @@
 """Failure videos: only the failed episodes are driven again, each one's MP4 has a frame per step, and a
-replay that does not repeat its evaluated record says so."""
+replay that does not repeat its evaluated record says so; an interrupted video leaves nothing half-written."""
 
 from __future__ import annotations
 
 import dataclasses
 
 import cv2
+import numpy as np
+import pytest
 
+from vlmrl.envs.video import VideoWriter
 from vlmrl.eval.protocol import EvalSettings, PolicySpec, map_routes, plan_tasks, run_tasks
 from vlmrl.eval.videos import record_failures, video_name
 
@@ -35,3 +38,21 @@ def test_only_failures_are_recorded_and_a_differing_replay_is_flagged(tmp_path):
     assert frame_count(video["video"]) == records[1].steps
     assert sorted(p.name for p in tmp_path.iterdir()) == [video_name(tasks[1])]
     assert record_failures(tasks, records, policy, tmp_path / "again", progress=False)[1]["same_as_evaluated"]
+
+
+@pytest.mark.parametrize("suffix", [".mp4", ".gif"])
+def test_an_interrupted_video_leaves_no_partial_file_and_an_old_video_as_it_was(tmp_path, suffix):
+    path = tmp_path / f"episode{suffix}"
+    frames = [np.full((32, 48, 3), value, np.uint8) for value in (0, 80, 160, 240)]
+    with VideoWriter(path, fps=15) as writer:
+        for frame in frames:
+            writer.add(frame)
+    whole = path.read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+    with pytest.raises(KeyboardInterrupt), VideoWriter(path, fps=15) as writer:
+        writer.add(frames[0])
+        raise KeyboardInterrupt  # Ctrl-C in the middle of an episode
+    assert path.read_bytes() == whole and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+    if suffix == ".mp4":
+        assert frame_count(str(path)) == len(frames)

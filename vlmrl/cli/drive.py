@@ -150,11 +150,9 @@ def run(args: argparse.Namespace) -> int:
     video_path = check_video_path(args.video, args.force) if args.video else None
 
     import numpy as np
-    from tqdm import tqdm
 
-    from vlmrl.core.state import CollisionKind
     from vlmrl.envs.driving_env import DrivingEnv
-    from vlmrl.envs.video import VideoWriter, episode_panel
+    from vlmrl.envs.video import VideoWriter
     from vlmrl.worlds import make_env
 
     lights, walkers = args.traffic_lights, args.pedestrians
@@ -192,7 +190,45 @@ def run(args: argparse.Namespace) -> int:
         10 if args.routes == "eval" and args.start is None and args.scenario is None else 1
     )
     env.action_space.seed(args.seed)
-    writer = VideoWriter(video_path, env.metadata["render_fps"]) if video_path else None
+    if video_path is None:
+        episodes = _drive(env, args, actors, n_episodes, None)
+    else:
+        with VideoWriter(video_path, env.metadata["render_fps"]) as writer:
+            episodes = _drive(env, args, actors, n_episodes, writer)
+    env.close()
+    summary = {
+        "success_rate": float(np.mean([e["success"] for e in episodes])),
+        "collision_rate": float(np.mean([e["collided"] for e in episodes])),
+        "episodes": len(episodes),
+        "map": env.graph.name,
+        "traffic": traffic_name(env.n_vehicles),
+        **({"scenario": args.scenario} if args.scenario is not None else {}),
+        "policy": checkpoint.describe() if checkpoint is not None else (args.policy or "autopilot"),
+    }
+    if args.json:
+        video = {"video": str(video_path)} if video_path else {}
+        print(json.dumps({"episodes": episodes, "summary": summary, **video}))
+    else:
+        for i, e in enumerate(episodes):
+            print(
+                f"episode {i}: route {e['route'][0]}->{e['route'][1]}  {e['termination']:<10} "
+                f"success={e['success']!s:<5} distance={e['distance_m']:.0f} m  time={e['time_s']:.0f} s"
+                + (f"  collision={e['collision_kind']}" if e["collided"] else "")
+                + (f"  {scenario_line(e['scenario'])}" if "scenario" in e else "")
+            )
+        print(f"success rate {summary['success_rate']:.2f}, collision rate {summary['collision_rate']:.2f}")
+        if video_path:
+            print(f"video: {video_path}")
+    return 0
+
+
+def _drive(env, args: argparse.Namespace, actors, n_episodes: int, writer) -> list[dict]:
+    """Drive `n_episodes` episodes, each frame's panel into `writer` when given; one record per episode."""
+    from tqdm import tqdm
+
+    from vlmrl.core.state import CollisionKind
+    from vlmrl.envs.video import episode_panel
+
     episodes = []
     bar = tqdm(range(n_episodes), desc="episodes", unit="ep", file=sys.stderr, disable=n_episodes < 2)
     for episode in bar:
@@ -220,33 +256,7 @@ def run(args: argparse.Namespace) -> int:
                 **({"scenario": info["scenario"]} if "scenario" in info else {}),
             }
         )
-    if writer is not None:
-        writer.close()
-    env.close()
-    summary = {
-        "success_rate": float(np.mean([e["success"] for e in episodes])),
-        "collision_rate": float(np.mean([e["collided"] for e in episodes])),
-        "episodes": len(episodes),
-        "map": env.graph.name,
-        "traffic": traffic_name(env.n_vehicles),
-        **({"scenario": args.scenario} if args.scenario is not None else {}),
-        "policy": checkpoint.describe() if checkpoint is not None else (args.policy or "autopilot"),
-    }
-    if args.json:
-        video = {"video": str(video_path)} if video_path else {}
-        print(json.dumps({"episodes": episodes, "summary": summary, **video}))
-    else:
-        for i, e in enumerate(episodes):
-            print(
-                f"episode {i}: route {e['route'][0]}->{e['route'][1]}  {e['termination']:<10} "
-                f"success={e['success']!s:<5} distance={e['distance_m']:.0f} m  time={e['time_s']:.0f} s"
-                + (f"  collision={e['collision_kind']}" if e["collided"] else "")
-                + (f"  {scenario_line(e['scenario'])}" if "scenario" in e else "")
-            )
-        print(f"success rate {summary['success_rate']:.2f}, collision rate {summary['collision_rate']:.2f}")
-        if video_path:
-            print(f"video: {video_path}")
-    return 0
+    return episodes
 
 
 def traffic_name(n_vehicles: int) -> str:

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -22,15 +23,27 @@ def check_video_path(path: str, force: bool = False) -> Path:
 
 
 class VideoWriter:
-    """Collects RGB frames (H,W,3) uint8 and writes them at `fps` when closed."""
+    """Collects RGB frames (H,W,3) uint8 and writes them at `fps` into a partial file beside `path`, which
+    becomes `path` only when the writer closes cleanly: use it as `with VideoWriter(...) as writer`, so an
+    interrupted episode leaves no truncated video and an existing one is replaced only by a whole one."""
 
     def __init__(self, path: Path, fps: float) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         self.path = path
         self.fps = fps
+        self._partial = path.with_name(f"{path.stem}.partial{path.suffix}")
         self._mp4: cv2.VideoWriter | None = None
         self._gif_frames: list[np.ndarray] = []
         self._count = 0
+
+    def __enter__(self) -> VideoWriter:
+        return self
+
+    def __exit__(self, kind, error, traceback) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.discard()
 
     def add(self, rgb: np.ndarray) -> None:
         """Append one RGB frame (a GIF keeps every GIF_STRIDE-th frame)."""
@@ -41,7 +54,7 @@ class VideoWriter:
             if self._mp4 is None:
                 height, width = rgb.shape[:2]
                 fourcc = cv2.VideoWriter.fourcc(*"mp4v")
-                self._mp4 = cv2.VideoWriter(str(self.path), fourcc, self.fps, (width, height))
+                self._mp4 = cv2.VideoWriter(str(self._partial), fourcc, self.fps, (width, height))
                 if not self._mp4.isOpened():
                     raise UserError(
                         f"cannot write video {self.path}: OpenCV has no MP4 encoder here; use a .gif path"
@@ -50,15 +63,23 @@ class VideoWriter:
         self._count += 1
 
     def close(self) -> None:
-        """Finish the file: release the MP4 writer or write the GIF frames."""
+        """Finish the video and move it onto `path`."""
         if self._mp4 is not None:
             self._mp4.release()
         elif self._gif_frames:
             import imageio.v3 as iio
 
             iio.imwrite(
-                self.path, np.stack(self._gif_frames), duration=1000.0 * GIF_STRIDE / self.fps, loop=0
+                self._partial, np.stack(self._gif_frames), duration=1000.0 * GIF_STRIDE / self.fps, loop=0
             )
+        if self._partial.exists():
+            os.replace(self._partial, self.path)
+
+    def discard(self) -> None:
+        """Drop what was written so far; `path` is left as it was."""
+        if self._mp4 is not None:
+            self._mp4.release()
+        self._partial.unlink(missing_ok=True)
 
 
 def episode_panel(env, obs: dict, info: dict, label: str) -> np.ndarray:

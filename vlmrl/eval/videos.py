@@ -45,11 +45,8 @@ def record_failures(
             failed, desc="failure videos", unit="ep", file=sys.stderr, disable=not progress
         ):
             label = f"route {task.route_index} seed {task.seed}"
-            writer = VideoWriter(out / video_name(task), runner.env(task).metadata["render_fps"])
-            try:
+            with VideoWriter(out / video_name(task), runner.env(task).metadata["render_fps"]) as writer:
                 replay = runner.run(task, _recorder(writer, label))
-            finally:
-                writer.close()
             videos.append(
                 {
                     "video": str(writer.path),

@@ -114,8 +114,11 @@ def test_reward_fn5_speed_band(speed, expected):
 
 
 def test_reward_fn5_factors_and_terminal_penalty():
-    s = state(2, speed_kmh=22.0, lateral_offset_m=1.5, termination=[Termination.NONE, Termination.STALLED])
+    stalled = [Termination.NONE, Termination.STALLED]
+    s = state(2, speed_kmh=22.0, lateral_offset_m=1.5, termination=stalled, terminal=[False, True])
     np.testing.assert_allclose(reward("reward_fn5", None, s), [0.5, -10.0])
+    cut_short = state(2, speed_kmh=22.0, lateral_offset_m=1.5, termination=stalled, terminal=[False, False])
+    np.testing.assert_allclose(reward("reward_fn5", None, cut_short), [0.5, 0.5])  # a truncated stall
 
 
 def test_tirl_collision_penalty_fires_on_the_terminal_collision_step():

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import pytest
+
 from vlmrl.config import load_config
 from vlmrl.core.state import Termination
+from vlmrl.rewards.factors import failed
 from vlmrl.rl.envs import build_env
 
 
@@ -16,6 +19,18 @@ def test_a_training_env_stalls_after_the_configs_stall_time():
         steps += 1
     assert steps == 30  # 2 s x 15 steps/s below 1 km/h
     assert env.unwrapped.state.termination == Termination.STALLED
+    env.close()
+
+
+@pytest.mark.parametrize("truncates", [False, True])
+def test_a_stall_fails_with_the_penalty_or_with_stall_truncates_is_cut_short_without_it(truncates):
+    overrides = ["env.traffic=empty", "env.stall_time_s=1", f"env.stall_truncates={truncates}"]
+    env = build_env(load_config(None, overrides), seed=0, with_frames=False)
+    env.reset(seed=0)
+    for _ in range(15):
+        _, _, terminated, truncated, info = env.step([0.0, -1.0])
+    assert info["termination"] == "stalled" and (terminated, truncated) == (not truncates, truncates)
+    assert bool(failed(env.unwrapped.state)[0]) is not truncates  # the terminal penalty's condition
     env.close()
 
 

@@ -118,6 +118,11 @@ class EnvConfig(Section):
         description="a training episode ends STALLED after this long below 1 km/h (the paper's 90 s); "
         "validation and evaluation always use 90 s",
     )
+    stall_truncates: bool = Field(
+        False,
+        description="a training episode that stalls is cut short (truncated: no failure penalty, the "
+        "critic bootstraps its value) instead of failing with the terminal penalty, as the paper's does",
+    )
 
 
 class CarlaConfig(Section):

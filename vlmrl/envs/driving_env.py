@@ -9,7 +9,8 @@ Termination (the paper, Sec. 5.1, and the reference): collision (a vehicle, or a
 leaving the drivable area); more than 3 m from the route's lane centre (training); slower than
 1 km/h for 90 s; above `max_speed_kmh` if set (training; off by default, the paper has none);
 the route's end (evaluation). Success = the final waypoint reached within 5 m. Reaching the distance
-budget is a truncation (the task has no natural end there), every other end is a termination.
+budget is a truncation (the task has no natural end there), and so is a stall with `stall_truncates`
+(a training episode cut short to save steps, not failed); every other end is a termination.
 
 Traffic lights (`traffic_lights`): `off` (default, the paper's setting: the agent does not consider
 lights, the world keeps every light green); `observe` (the world cycles its lights, the BEV gains a
@@ -111,6 +112,7 @@ class DrivingEnv(gym.Env):
         max_speed_kmh: float | None = None,
         stall_speed_kmh: float = 1.0,
         stall_time_s: float = 90.0,
+        stall_truncates: bool = False,
         success_radius_m: float = 5.0,
         reward_fn: Callable[[DrivingState], float] | None = None,
         bev_spec: ViewSpec = BEV_SPEC,
@@ -141,6 +143,7 @@ class DrivingEnv(gym.Env):
         self.max_speed_kmh = max_speed_kmh
         self.stall_speed_kmh = stall_speed_kmh
         self.stall_steps = int(round(stall_time_s / world.dt))
+        self.stall_truncates = stall_truncates
         self.success_radius_m = success_radius_m
         self.reward_fn = reward_fn
         self._bev = bev_renderer or BevRenderer(
@@ -387,10 +390,12 @@ class DrivingEnv(gym.Env):
         """Training only, when max_speed_kmh is set: above it."""
         return not self.eval_mode and self.max_speed_kmh is not None and speed_kmh > self.max_speed_kmh
 
-    @staticmethod
-    def _is_truncation(termination: Termination) -> bool:
-        """The distance budget is a truncation (the task has no natural end there); every other end terminates."""
-        return termination == Termination.DISTANCE
+    def _is_truncation(self, termination: Termination) -> bool:
+        """The distance budget is a truncation (the task has no natural end there), and so is a stall when
+        `stall_truncates`; every other end terminates."""
+        return termination == Termination.DISTANCE or (
+            self.stall_truncates and termination == Termination.STALLED
+        )
 
     def _ego_collision(self, snap: WorldSnapshot) -> tuple[int, float] | None:
         """(CollisionKind, ego speed km/h) of this step's collision, pedestrian then vehicle hits first;

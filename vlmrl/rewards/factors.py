@@ -16,8 +16,10 @@ FAILURES = (Termination.COLLISION, Termination.OFF_ROUTE, Termination.STALLED, T
 
 
 def failed(state: DrivingState) -> np.ndarray:
-    """bool (N,): the episode ended on this step by a failure (not by success or a time limit)."""
-    return np.isin(np.atleast_1d(state.termination), np.asarray(FAILURES, dtype=np.int64))
+    """bool (N,): the episode terminated on this step by a failure (not by success, and not cut short: a
+    truncated stall pays no penalty)."""
+    ended = np.isin(np.atleast_1d(state.termination), np.asarray(FAILURES, dtype=np.int64))
+    return ended & np.atleast_1d(np.asarray(state.terminal, dtype=bool))
 
 
 def centering_factor(lateral_offset_m: np.ndarray, max_offset_m: float = 3.0) -> np.ndarray:

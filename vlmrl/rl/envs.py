@@ -63,6 +63,7 @@ def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int 
         traffic_lights=config.env.traffic_lights,
         pedestrians=config.env.pedestrians,
         stall_time_s=config.env.stall_time_s,
+        stall_truncates=config.env.stall_truncates,
         seed=seed,
         world_kwargs=world_kwargs,
         disable_env_checker=True,

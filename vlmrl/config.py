@@ -121,7 +121,8 @@ class EnvConfig(Section):
     stall_truncates: bool = Field(
         False,
         description="a training episode that stalls is cut short (truncated: no failure penalty, the "
-        "critic bootstraps its value) instead of failing with the terminal penalty, as the paper's does",
+        "critic bootstraps its value) instead of failing with the terminal penalty, as the paper's does; "
+        "off, since on Town02 the agent then learned to stand (docs/results)",
     )
 
 

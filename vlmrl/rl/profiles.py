@@ -36,9 +36,10 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
         "algo.sac.ent_coef": "auto_0.1",
         # A training episode that stands still ends after 30 s instead of the paper's 90 s (validation and
         # evaluation keep 90 s): 23-31 % of VLM-RL's env steps in 25-minute runs were the last 90 s of
-        # stalled episodes. 30 s is above the longest stop of the autopilot in 800 s of regular traffic
-        # (27.9 s). Three VLM-RL seeds, 25 CPU-minutes each (docs/results): test SR 0.80 / 0.00 / 0.77 ->
-        # 0.93 / 0.10 / 0.90, collision rate 0.20 / 0.00 / 0.23 -> 0.07 / 0.07 / 0.10.
+        # stalled episodes. 30 s is above the longest stop of the autopilot in 800 s of grid_small's regular
+        # traffic (27.9 s; on Town02, 1 of its 146 stops in 4 x 800 s was longer, 44.5 s). Three VLM-RL
+        # seeds, 25 CPU-minutes each (docs/results): test SR 0.80 / 0.00 / 0.77 -> 0.93 / 0.10 / 0.90,
+        # collision rate 0.20 / 0.00 / 0.23 -> 0.07 / 0.07 / 0.10.
         "env.stall_time_s": 30.0,
     },
     "ppo": {},

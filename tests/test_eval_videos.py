@@ -4,6 +4,10 @@ replay that does not repeat its evaluated record says so; an interrupted video l
 from __future__ import annotations
 
 import dataclasses
+import signal
+import subprocess
+import sys
+import time
 
 import cv2
 import numpy as np
@@ -56,3 +60,26 @@ def test_an_interrupted_video_leaves_no_partial_file_and_an_old_video_as_it_was(
     assert path.read_bytes() == whole and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
     if suffix == ".mp4":
         assert frame_count(str(path)) == len(frames)
+
+
+@pytest.mark.parametrize(("signum", "exit_code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_stopped_drive_leaves_no_partial_video(tmp_path, signum, exit_code):
+    """`vlmrl drive --video` stopped by SIGTERM (a scheduler's stop) or Ctrl-C mid-episode: the command's
+    exit code says which, and neither the video nor its partial file is left behind."""
+    video = tmp_path / "drive.mp4"
+    drive = ["drive", "--map", "grid_small", "--episodes", "3", "--video", str(video)]
+    process = subprocess.Popen(
+        [sys.executable, "-m", "vlmrl", *drive],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.monotonic() + 120
+    while not list(tmp_path.glob("*.partial.mp4")):
+        assert process.poll() is None and time.monotonic() < deadline, process.stderr
+        time.sleep(0.05)
+    process.send_signal(signum)
+    _, err = process.communicate(timeout=60)
+    assert process.returncode == exit_code, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []

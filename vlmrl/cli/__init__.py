@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
+import threading
+from collections.abc import Iterator
 from typing import NoReturn
 
 from vlmrl.config import MAX_SEED
@@ -46,21 +50,43 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run one command; a UserError prints one line and exits 2, Ctrl-C exits 130."""
+    """Run one command; a UserError prints one line and exits 2, Ctrl-C exits 130 and SIGTERM 143 (both
+    after the command's own clean-up: a half-written video or output is removed, as on Ctrl-C)."""
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
         return 0
+    received: list[int] = []
     try:
-        check_common(args)
-        return int(args.func(args) or 0)
+        with _sigterm_as_interrupt(received):
+            check_common(args)
+            return int(args.func(args) or 0)
     except UserError as exc:
         print(f"vlmrl: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
         print("vlmrl: interrupted", file=sys.stderr)
-        return 130
+        return 128 + received[0] if received else 130
+
+
+@contextlib.contextmanager
+def _sigterm_as_interrupt(received: list[int]) -> Iterator[None]:
+    """While a command runs, SIGTERM raises KeyboardInterrupt as Ctrl-C does (`received` records it);
+    commands with their own stop handling (train, experiment) replace it while they run."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: object) -> None:
+        received.append(signum)
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def check_common(args: argparse.Namespace) -> None:

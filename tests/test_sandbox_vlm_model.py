@@ -95,6 +95,23 @@ def one_thread():
     torch.set_num_threads(threads)
 
 
+def test_caption_features_do_not_depend_on_the_padding_cut():
+    """The training bank's MiniLM features, computed on batches cut to their longest caption, equal those of
+    captions padded to the full context length (padding is masked out of attention and pooling)."""
+    from vlmrl.sandbox.train import pooled_minilm_features
+    from vlmrl.vlm.sandbox.model import DEFAULT_MODEL_CFG, tokenizer_for
+
+    model, tokenizer = build_model(), tokenizer_for(DEFAULT_MODEL_CFG)
+    texts = ["A crash", "Two cars have collided with each other on the road at a busy junction", "Nobody"]
+    cut = pooled_minilm_features(model, tokenizer, texts, progress=False, batch=2)
+    tokens = tokenizer(texts)
+    mask = (tokens != model.text.config.pad_token_id).long()
+    assert int(mask.sum(dim=1).max()) < tokens.shape[1]  # the cut is real
+    with torch.inference_mode():
+        padded = model.text.pooler(model.text.transformer(input_ids=tokens, attention_mask=mask), mask)
+    torch.testing.assert_close(cut, padded, atol=1e-5, rtol=0)
+
+
 def test_short_training_run_lowers_the_contrastive_loss(tmp_path, one_thread):
     from vlmrl.maps import load_map
     from vlmrl.sandbox.train import (

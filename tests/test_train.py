@@ -237,16 +237,22 @@ def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
     assert buffer["rows_added"] == steps  # the step the stop cut short is stored too
 
 
-@pytest.mark.parametrize(("config", "sets"), [("vlm_rl", SMALL_SAC[:1]), ("vlm_rl_ppo", [])])
-def test_smoke_2000_steps(tmp_path, tiny_model, config, sets):
+# The default learners' code paths with fewer gradient steps (a smoke test, not a learning test); 1000
+# steps hold one PPO rollout of the default 1024 and over 50 SAC update phases.
+SMOKE_SETS = {
+    "vlm_rl": [*SMALL_SAC[:1], "algo.sac.gradient_steps=2", "algo.sac.batch_size=32"],
+    "vlm_rl_ppo": ["algo.ppo.n_epochs=2"],
+}
+
+
+@pytest.mark.parametrize(("config", "sets"), SMOKE_SETS.items())
+def test_smoke_1000_steps(tmp_path, tiny_model, config, sets):
     run_dir = tmp_path / config
-    assert (
-        train(config, run_dir, 2000, [f"vlm.model={tiny_model}", "train.checkpoint_every=1000", *sets]) == 0
-    )
-    assert (run_dir / "checkpoints" / "model_1000_steps.zip").is_file()
-    assert saved_timesteps(run_dir / "last" / "model.zip") >= 2000
+    assert train(config, run_dir, 1000, [f"vlm.model={tiny_model}", "train.checkpoint_every=500", *sets]) == 0
+    assert (run_dir / "checkpoints" / "model_500_steps.zip").is_file()
+    assert saved_timesteps(run_dir / "last" / "model.zip") >= 1000
     last_row = log_rows(run_dir)[-1]
-    assert float(last_row["time/total_timesteps"]) >= 2000 and last_row["labeller/frames_per_second"] != ""
+    assert float(last_row["time/total_timesteps"]) >= 1000 and last_row["labeller/frames_per_second"] != ""
 
 
 def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_path):

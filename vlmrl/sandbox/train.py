@@ -137,13 +137,17 @@ class CaptionTargets:
 def pooled_minilm_features(
     model, tokenizer, texts: list[str], progress: bool = True, batch: int = 256
 ) -> torch.Tensor:
-    """Mean-pooled MiniLM outputs (before the trainable projection) of `texts`, (K, 384)."""
+    """Mean-pooled MiniLM outputs (before the trainable projection) of `texts`, (K, 384). Each batch is
+    cut to its longest caption: padding is masked out of attention and pooling, and captions are a few
+    tokens of the context length, so the cut changes no feature and saves most of the work."""
     text = model.text
     rows = []
     with torch.inference_mode():
         for start in tqdm(range(0, len(texts), batch), desc="embedding captions", disable=not progress):
             tokens = tokenizer(texts[start : start + batch])
             mask = (tokens != text.config.pad_token_id).long()
+            length = int(mask.sum(dim=1).max())
+            tokens, mask = tokens[:, :length], mask[:, :length]
             rows.append(text.pooler(text.transformer(input_ids=tokens, attention_mask=mask), mask))
     return torch.cat(rows).clone()
 

@@ -62,10 +62,10 @@ def test_an_interrupted_video_leaves_no_partial_file_and_an_old_video_as_it_was(
         assert frame_count(str(path)) == len(frames)
 
 
-@pytest.mark.parametrize(("signum", "exit_code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
-def test_a_stopped_drive_leaves_no_partial_video(tmp_path, signum, exit_code):
-    """`vlmrl drive --video` stopped by SIGTERM (a scheduler's stop) or Ctrl-C mid-episode: the command's
-    exit code says which, and neither the video nor its partial file is left behind."""
+def test_a_drive_stopped_by_sigterm_leaves_no_partial_video(tmp_path):
+    """`vlmrl drive --video` stopped by SIGTERM (a scheduler's stop) mid-episode exits 143 after the same
+    clean-up as Ctrl-C: neither the video nor its partial file is left behind. (SIGINT is not sent: a
+    pytest started in the background passes an ignored SIGINT on to its children.)"""
     video = tmp_path / "drive.mp4"
     drive = ["drive", "--map", "grid_small", "--episodes", "3", "--video", str(video)]
     process = subprocess.Popen(
@@ -78,8 +78,8 @@ def test_a_stopped_drive_leaves_no_partial_video(tmp_path, signum, exit_code):
     while not list(tmp_path.glob("*.partial.mp4")):
         assert process.poll() is None and time.monotonic() < deadline, process.stderr
         time.sleep(0.05)
-    process.send_signal(signum)
+    process.send_signal(signal.SIGTERM)
     _, err = process.communicate(timeout=60)
-    assert process.returncode == exit_code, err
+    assert process.returncode == 143, err
     assert "interrupted" in err and "Traceback" not in err
     assert list(tmp_path.iterdir()) == []

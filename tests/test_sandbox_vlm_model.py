@@ -326,22 +326,22 @@ def test_the_shipped_pedestrian_model_tells_a_hit_walker_from_one_crossing_ahead
     assert normalised["collision"] < 0.25 and normalised["passing"] > 0.75, normalised
 
 
-def test_caption_ceiling_orders_the_situations_as_the_paper_pair_means_them():
+def test_caption_centre_scores_orders_the_situations_as_the_paper_pair_means_them():
     """The captions' own ordering of the paper pair, through the shipped model's text projection: a clear
     road above distant traffic above an imminent rear-end above a rear-end crash."""
-    from vlmrl.sandbox.ceiling import caption_ceiling
+    from vlmrl.sandbox.centres import caption_centre_scores
     from vlmrl.sandbox.evaluate import load_goals
     from vlmrl.vlm.sandbox.model import tokenizer_for
 
     model, config = load_model(model_folder(DEFAULT_VLM_MODEL))
     goals = load_goals()[:1]
-    scores = caption_ceiling(model, tokenizer_for(config["model_cfg"]), goals, captions=caption_bank(1))
+    scores = caption_centre_scores(model, tokenizer_for(config["model_cfg"]), goals, captions=caption_bank(1))
     paper = scores[goals[0].name]
     assert set(paper) == {s.name.lower() for s in Situation}
     assert paper["clear"] > paper["traffic"] > paper["imminent_rear"] > paper["collision_rear"], paper
 
 
-def test_caption_ceiling_refuses_a_model_without_captions(capsys):
-    assert main(["vlm", "caption-ceiling", "--model", "ViT-B-32/laion2b_s34b_b79k"]) == 2
+def test_caption_centre_scores_refuses_a_model_without_captions(capsys):
+    assert main(["vlm", "caption-centres", "--model", "ViT-B-32/laion2b_s34b_b79k"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "not a sandbox model" in err

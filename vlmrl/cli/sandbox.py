@@ -1,4 +1,4 @@
-"""`vlmrl vlm train-sandbox`, `eval-sandbox`, `calibrate` and `caption-ceiling`: reproduce and check the
+"""`vlmrl vlm train-sandbox`, `eval-sandbox`, `calibrate` and `caption-centres`: reproduce and check the
 offline model, fit windows, check a caption recipe against a goal pair.
 
 Only argparse at import time; torch, open_clip and the maps load inside the command functions.
@@ -125,16 +125,16 @@ def add_calibrate_parser(subparsers: argparse._SubParsersAction) -> None:
     parser.set_defaults(func=run_calibrate)
 
 
-def add_ceiling_parser(subparsers: argparse._SubParsersAction) -> None:
-    """Add `vlmrl vlm caption-ceiling`."""
+def add_centres_parser(subparsers: argparse._SubParsersAction) -> None:
+    """Add `vlmrl vlm caption-centres`."""
     parser = subparsers.add_parser(
-        "caption-ceiling",
+        "caption-centres",
         help="per situation, the CLG score the training captions set before any image is seen",
         description="For a sandbox model: per situation, the CLG score (alpha sim(pos) - (1 - alpha) "
         "sim(neg), alpha 0.5) of an image embedding at the centre of the captions the model's training "
         "pulls that situation's frames toward, per goal pair, through the model's text projection and the "
         "caption bank of this checkout (docs/offline_vlm.md). It tells how the captions order the "
-        "situations for a goal pair, and so whether a caption edit can lower a situation's score.",
+        "situations for a goal pair, and where a caption edit moves a situation's training target.",
     )
     parser.add_argument(
         "--model",
@@ -147,7 +147,7 @@ def add_ceiling_parser(subparsers: argparse._SubParsersAction) -> None:
         help="JSON list of {name, positive, negative} (default: the shipped pairs)",
     )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.set_defaults(func=run_ceiling)
+    parser.set_defaults(func=run_centres)
 
 
 def run_train(args: argparse.Namespace) -> int:
@@ -347,23 +347,23 @@ def _held_out_town(model: str) -> str:
     return held_out[0]
 
 
-def run_ceiling(args: argparse.Namespace) -> int:
+def run_centres(args: argparse.Namespace) -> int:
     """Print each situation's caption-centre CLG score per goal pair."""
     from vlmrl.core.errors import UserError
     from vlmrl.sandbox.calibrate import check_goals
-    from vlmrl.sandbox.ceiling import caption_ceiling
+    from vlmrl.sandbox.centres import caption_centre_scores
     from vlmrl.sandbox.evaluate import DEFAULT_GOALS, load_goals
     from vlmrl.vlm.sandbox.model import load_model, tokenizer_for
 
     if not accepts_sandbox(args.model):
         raise UserError(
             f"--model {args.model} is not a sandbox model (a shipped vlmrl-sandbox name or a folder written by "
-            "`vlmrl vlm train-sandbox`): the ceiling needs the captions the model was trained on"
+            "`vlmrl vlm train-sandbox`): the centres need the captions the model was trained on"
         )
     goals = load_goals(args.goals or DEFAULT_GOALS)
     check_goals(goals)
     model, config = load_model(model_folder(args.model))
-    scores = caption_ceiling(model, tokenizer_for(config["model_cfg"]), goals, progress=not args.json)
+    scores = caption_centre_scores(model, tokenizer_for(config["model_cfg"]), goals, progress=not args.json)
     if args.json:
         print(json.dumps({"model": args.model, "alpha": 0.5, "situations_on_a_road": scores}))
         return 0

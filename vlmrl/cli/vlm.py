@@ -10,7 +10,7 @@ import json
 import math
 from pathlib import Path
 
-from vlmrl.cli.sandbox import add_calibrate_parser, add_ceiling_parser, add_eval_parser, add_train_parser
+from vlmrl.cli.sandbox import add_calibrate_parser, add_centres_parser, add_eval_parser, add_train_parser
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -21,7 +21,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     add_train_parser(vlm_sub)
     add_eval_parser(vlm_sub)
     add_calibrate_parser(vlm_sub)
-    add_ceiling_parser(vlm_sub)
+    add_centres_parser(vlm_sub)
 
 
 def add_score_command(subparsers: argparse._SubParsersAction) -> None:

@@ -1,11 +1,12 @@
-"""What the captions alone make of a goal pair: per situation, the CLG score of an image embedding at the
-centre of the captions the sandbox model trains that situation's frames toward.
+"""What the captions alone make of a goal pair: per situation, the CLG score of the centre of the captions
+the sandbox model trains that situation's frames toward.
 
 The image -> caption-bank loss pulls each frame toward its situation's caption targets, so this centre is
-where a perfectly trained image tower would put the frame. Its CLG score is a ceiling the caption groups
-set before any image is seen: a recipe whose captions put a standing queue near the positive goal cannot
-train its frames below it. Cheap (one MiniLM pass over the bank), so caption edits can be checked before
-a 10-minute training run.
+about where a well-trained image tower puts such a frame. Its score tells how the caption groups order
+the situations for a goal pair before any image is seen (a standing queue whose captions sit near the
+positive goal is trained toward a high score). Real frames land near their centre, not on it: the tower
+mixes situations that look alike. One MiniLM pass over the bank, so a caption edit can be checked before
+a training run.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from vlmrl.sandbox.evaluate import GoalPair
 from vlmrl.sandbox.train import CaptionTargets, pooled_minilm_features
 
 
-def caption_ceiling(
+def caption_centre_scores(
     model,
     tokenizer,
     goals: list[GoalPair],

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import importlib
 import signal
 import sys
-import threading
-from collections.abc import Iterator
 from typing import NoReturn
 
+from vlmrl.cli.stopping import signals_interrupt
 from vlmrl.config import MAX_SEED
 from vlmrl.core.errors import UserError
 
@@ -59,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     received: list[int] = []
     try:
-        with _sigterm_as_interrupt(received):
+        with signals_interrupt((signal.SIGTERM,), received):  # train and experiment set their own
             check_common(args)
             return int(args.func(args) or 0)
     except UserError as exc:
@@ -68,25 +66,6 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("vlmrl: interrupted", file=sys.stderr)
         return 128 + received[0] if received else 130
-
-
-@contextlib.contextmanager
-def _sigterm_as_interrupt(received: list[int]) -> Iterator[None]:
-    """While a command runs, SIGTERM raises KeyboardInterrupt as Ctrl-C does (`received` records it);
-    commands with their own stop handling (train, experiment) replace it while they run."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def interrupt(signum: int, frame: object) -> None:
-        received.append(signum)
-        raise KeyboardInterrupt
-
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def check_common(args: argparse.Namespace) -> None:

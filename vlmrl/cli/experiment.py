@@ -8,6 +8,8 @@ import signal
 import sys
 from pathlib import Path
 
+from vlmrl.cli.stopping import signals_interrupt
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     """Add `vlmrl experiment`."""
@@ -89,20 +91,12 @@ def run(args: argparse.Namespace) -> int:
         print_plan(plan, statuses(plan), workers)
         return 0
     received: list[int] = []  # the stop signals, in order; the first sets the exit code (130 or 143)
-
-    def stop(signum: int, frame: object) -> None:
-        received.append(signum)
-        raise KeyboardInterrupt  # SIGINT and SIGTERM stop the suite alike: every run checkpoints first
-
-    previous = {signum: signal.signal(signum, stop) for signum in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        rc = run_suite(plan, jobs=jobs, ray_address=args.ray)
+    try:  # SIGINT and SIGTERM stop the suite alike: every run checkpoints first
+        with signals_interrupt((signal.SIGINT, signal.SIGTERM), received):
+            rc = run_suite(plan, jobs=jobs, ray_address=args.ray)
     except KeyboardInterrupt:  # stopped before any run began or after they all ended
         print("vlmrl experiment: interrupted", file=sys.stderr)
         rc = 130
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
     return 128 + received[0] if rc == 130 and received else rc
 
 

@@ -100,6 +100,10 @@ DAMAGES = {
         lambda r: _truncate(r / "last" / "replay_buffer" / "obs_bev.npy"),
         "its last/replay_buffer/obs_bev.npy is damaged",
     ),
+    "truncated thinned next observations": (
+        lambda r: _truncate(r / "last" / "replay_buffer" / "next_obs_bev_values.npy"),
+        "its last/replay_buffer/next_obs_bev_values.npy is damaged",
+    ),
     "missing replay array": (
         lambda r: (r / "last" / "replay_buffer" / "actions.npy").unlink(),
         "its last/replay_buffer/actions.npy is missing",

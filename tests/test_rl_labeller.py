@@ -4,6 +4,7 @@ rewards are exactly the reward method's values for the same inputs."""
 
 from __future__ import annotations
 
+import json
 import threading
 import time
 
@@ -207,6 +208,68 @@ def test_replay_buffer_save_and_load_round_trip(tmp_path):
     labeller.close()
 
 
+def episodes_step(step: int, n_envs: int, rng: np.random.Generator):
+    """A vector step of episodes 7 steps long (env e's offset by e): obs t, next obs t + 1, and at an
+    episode's end a terminal observation unlike the next episode's first (as SB3's VecEnv gives)."""
+    t = step + np.arange(n_envs)
+    ends = t % 7 == 6
+    obs = {
+        key: rng.integers(0, 3, (n_envs, *space.shape)).astype(space.dtype)
+        for key, space in OBS_SPACE.spaces.items()
+    }
+    for key in obs:
+        obs[key][:] = (t % 251).reshape(-1, *[1] * (obs[key].ndim - 1))
+    next_obs = {key: value + 1 for key, value in obs.items()}
+    for key in next_obs:
+        next_obs[key][ends] = 200 + rng.integers(0, 3)
+    infos = [{STATE_INFO_KEY: one_state(step * n_envs + env)} for env in range(n_envs)]
+    actions = rng.uniform(-1, 1, (n_envs, 2)).astype(np.float32)
+    return obs, next_obs, actions, np.zeros(n_envs, np.float32), ends.astype(np.float32), infos
+
+
+@pytest.mark.parametrize("steps", [23, 130])  # part of a lap, and 2.6 laps of the 50-row ring
+def test_saved_replay_buffer_keeps_only_the_next_observations_it_cannot_rebuild(tmp_path, steps):
+    n_envs, rng = 2, np.random.default_rng(0)
+    buffer = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs)
+    labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=4, capacity=16)
+    buffer.attach(labeller)
+    for step in range(steps):
+        buffer.add(*episodes_step(step, n_envs, rng))
+    labeller.flush()
+    buffer.save_to(tmp_path / "rb")
+    used = buffer.buffer_size if buffer.full else buffer.pos
+    ends = int(buffer.dones[:used].sum())
+    saved = np.load(tmp_path / "rb" / "next_obs_bev_values.npy")
+    assert ends <= len(saved) <= ends + n_envs  # the episode ends, and the newest row of each env
+    restored = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs)
+    restored.load_from(tmp_path / "rb")
+    for key in OBS_SPACE.spaces:
+        np.testing.assert_array_equal(restored.observations[key][:used], buffer.observations[key][:used])
+        np.testing.assert_array_equal(
+            restored.next_observations[key][:used], buffer.next_observations[key][:used]
+        )
+    for name in ("actions", "rewards", "dones"):
+        np.testing.assert_array_equal(getattr(restored, name), getattr(buffer, name))
+
+    legacy = tmp_path / "legacy"  # a folder written before next observations were thinned
+    legacy.mkdir()
+    arrays = {f"obs_{k}": v for k, v in buffer.observations.items()}
+    arrays |= {f"next_obs_{k}": v for k, v in buffer.next_observations.items()}
+    arrays |= {name: getattr(buffer, name) for name in ("actions", "rewards", "dones", "timeouts")}
+    for name, array in arrays.items():
+        np.save(legacy / f"{name}.npy", array[:used])
+    meta = json.loads((tmp_path / "rb" / "buffer.json").read_text())
+    meta = {k: meta[k] for k in ("pos", "full", "rows_added", "n_envs", "rows_used")} | {
+        "arrays": list(arrays)
+    }
+    (legacy / "buffer.json").write_text(json.dumps(meta))
+    old = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs)
+    old.load_from(legacy)
+    for key in OBS_SPACE.spaces:
+        np.testing.assert_array_equal(old.next_observations[key][:used], buffer.next_observations[key][:used])
+    labeller.close()
+
+
 def rollout_infos(step: int, n_envs: int) -> list[dict]:
     return [{STATE_INFO_KEY: one_state(step * n_envs + env)} for env in range(n_envs)]
 
@@ -261,7 +324,8 @@ def test_a_100k_replay_buffer_of_the_default_observation_fits_in_6_gb():
 
     space = observation_space((len(BEV_CHANNELS), BEV_SPEC.size_px, BEV_SPEC.size_px), 15)
     buffer = LabelledReplayBuffer(100_000, space, ACT_SPACE, device="cpu")  # zero pages: nothing resident yet
-    total = sum(array.nbytes for array in buffer._arrays().values())
+    arrays = [*buffer._row_arrays().values(), *buffer.next_observations.values()]
+    total = sum(array.nbytes for array in arrays)
     assert total <= 6e9, f"{total / 1e9:.2f} GB"
 
 

@@ -22,6 +22,7 @@ from vlmrl.rl.labeller import RewardLabeller
 
 STATE_INFO_KEY = "state"  # the env's DrivingState after the step
 FRAME_INFO_KEY = "vlm_frame"  # the RGB frame after the step, added by `LabellingInputs` for VLM methods
+BREAK_SCAN_ROWS = 1024  # rows compared at a time when saving (a BEV chunk of about 25 MB)
 
 
 def pop_labelling_inputs(infos: list[dict[str, Any]]) -> tuple[DrivingState, np.ndarray | None]:
@@ -137,28 +138,39 @@ class LabelledReplayBuffer(DictReplayBuffer):
         )
 
     def save_to(self, directory: Path) -> None:
-        """Write the used rows (one .npy per array) and buffer.json (counters, array names, rows used);
-        every stored row must be labelled."""
+        """Write the used rows (one .npy per array) and buffer.json (counters, files, rows in each);
+        every stored row must be labelled.
+
+        A next observation is almost always the observation stored one row later, so only the others
+        (episode ends, the newest row) are written, as `next_obs_KEY_where` (row, env) and
+        `next_obs_KEY_values`: that halves the folder, and `load_from` rebuilds the rest exactly.
+        """
         if self.rows_labelled != self.rows_added:
             raise RuntimeError("flush the labeller before saving the replay buffer")
         directory.mkdir(parents=True, exist_ok=True)
         used = self.buffer_size if self.full else self.pos
-        arrays = self._arrays()
-        for name, array in arrays.items():
-            np.save(directory / f"{name}.npy", array[:used])
+        files = {name: array[:used] for name, array in self._row_arrays().items()}
+        for key, next_obs in self.next_observations.items():
+            where = self._next_obs_breaks(key, used)
+            files[f"next_obs_{key}_where"] = where
+            files[f"next_obs_{key}_values"] = next_obs[where[:, 0], where[:, 1]]
+        for name, array in files.items():
+            np.save(directory / f"{name}.npy", array)
         meta = {
             "pos": self.pos,
             "full": self.full,
             "rows_added": self.rows_added,
             "n_envs": self.n_envs,
             "rows_used": used,
-            "arrays": list(arrays),
+            "arrays": list(files),
+            "rows": {name: len(array) for name, array in files.items()},
         }
         (directory / "buffer.json").write_text(json.dumps(meta))
 
     def load_from(self, directory: Path) -> None:
-        """Restore what `save_to` wrote into this buffer; UserError naming the file that is missing,
-        unreadable or shaped for another buffer (the run cannot be resumed from it)."""
+        """Restore what `save_to` wrote into this buffer (also a folder from before next observations were
+        thinned, with whole `next_obs_KEY` arrays); UserError naming the file that is missing, unreadable
+        or shaped for another buffer (the run cannot be resumed from it)."""
         try:
             meta = json.loads((directory / "buffer.json").read_text())
             pos, full, rows_added, n_envs = (
@@ -167,33 +179,74 @@ class LabelledReplayBuffer(DictReplayBuffer):
                 int(meta["rows_added"]),
                 int(meta["n_envs"]),
             )
+            names = set(meta["arrays"])
         except (OSError, ValueError, KeyError, TypeError) as exc:
             raise UserError(f"replay buffer {directory / 'buffer.json'} cannot be read: {exc}") from None
         if n_envs != self.n_envs:
             raise UserError(
                 f"replay buffer {directory} was saved with {n_envs} envs, this run has {self.n_envs}"
             )
-        for name, array in self._arrays().items():
-            path = directory / f"{name}.npy"
-            try:
-                saved = np.load(path, mmap_mode="r")
-            except (OSError, ValueError, EOFError) as exc:
-                raise UserError(f"replay buffer {path} cannot be read: {exc}") from None
+        whole = self._row_arrays()
+        whole |= {f"next_obs_{k}": v for k, v in self.next_observations.items() if f"next_obs_{k}" in names}
+        loaded = {}
+        for name, array in whole.items():
+            saved = _load_array(directory / f"{name}.npy")
             if saved.shape[1:] != array.shape[1:] or len(saved) > len(array):
-                raise UserError(f"replay buffer {path}: saved shape {saved.shape} does not fit {array.shape}")
+                raise UserError(
+                    f"replay buffer {directory / name}.npy: saved shape {saved.shape} does not fit {array.shape}"
+                )
             array[: len(saved)] = saved
+            loaded[name] = len(saved)
+        for key in self.next_observations:
+            if f"next_obs_{key}" not in names:
+                self._rebuild_next_obs(directory, key, loaded[f"obs_{key}"])
         self.pos, self.full, self.rows_added = pos, full, rows_added
         self.transitions_labelled = self.rows_added * self.n_envs
 
-    def _arrays(self) -> dict[str, np.ndarray]:
+    def _row_arrays(self) -> dict[str, np.ndarray]:
+        """The arrays saved whole, one row per buffer row: observations, actions, rewards, episode ends."""
         arrays = {f"obs_{k}": v for k, v in self.observations.items()}
-        arrays |= {f"next_obs_{k}": v for k, v in self.next_observations.items()}
         return arrays | {
             "actions": self.actions,
             "rewards": self.rewards,
             "dones": self.dones,
             "timeouts": self.timeouts,
         }
+
+    def _rebuild_next_obs(self, directory: Path, key: str, used: int) -> None:
+        """next_observations[key] from the observations one row later, then the saved breaks on top."""
+        where = _load_array(directory / f"next_obs_{key}_where.npy")
+        values = _load_array(directory / f"next_obs_{key}_values.npy")
+        obs, next_obs = self.observations[key], self.next_observations[key]
+        if used:
+            next_obs[: used - 1] = obs[1:used]
+            next_obs[used - 1] = obs[0]
+        try:
+            next_obs[where[:, 0], where[:, 1]] = values
+        except (IndexError, ValueError) as exc:
+            raise UserError(
+                f"replay buffer {directory}/next_obs_{key}_*.npy do not fit this buffer: {exc}"
+            ) from None
+
+    def _next_obs_breaks(self, key: str, used: int) -> np.ndarray:
+        """(row, env) pairs, int64 (n, 2), whose next observation differs from the observation of row
+        (row + 1) % used: what `load_from` cannot rebuild from the observations."""
+        obs, next_obs = self.observations[key], self.next_observations[key]
+        breaks = [np.zeros((0, 2), np.int64)]
+        for start in range(0, used, BREAK_SCAN_ROWS):
+            stop = min(start + BREAK_SCAN_ROWS, used)
+            successors = obs[np.arange(start + 1, stop + 1) % used]
+            differs = (next_obs[start:stop] != successors).reshape(stop - start, self.n_envs, -1).any(axis=2)
+            breaks.append(np.argwhere(differs).astype(np.int64) + [start, 0])
+        return np.concatenate(breaks)
+
+
+def _load_array(path: Path) -> np.ndarray:
+    """A saved array, memory-mapped; UserError when it is missing or unreadable."""
+    try:
+        return np.load(path, mmap_mode="r")
+    except (OSError, ValueError, EOFError) as exc:
+        raise UserError(f"replay buffer {path} cannot be read: {exc}") from None
 
 
 class LabelledRolloutBuffer(DictRolloutBuffer):

@@ -34,7 +34,9 @@ BEST_DIR = "best"
 CHECKPOINTS_DIR = "checkpoints"
 MODEL_FILE = "model.zip"
 TRAINER_FILE = "trainer.json"  # in last/: the episode tracker's state and the training clock
-REPLAY_DIR = "replay_buffer"  # in last/ (SAC): one .npy per array and buffer.json
+REPLAY_DIR = (
+    "replay_buffer"  # in last/ (SAC): one .npy per array and buffer.json (LabelledReplayBuffer.save_to)
+)
 REPLAY_META = "buffer.json"
 STEP_FILE = re.compile(r"^model_(\d+)_steps\.zip$")
 OLD_SUFFIX = ".old"  # `last.old/`: the previous folder while `replace_folder` swaps a new one in
@@ -298,6 +300,7 @@ def _check_replay(run_dir: Path, folder: Path) -> None:
         meta = json.loads((folder / REPLAY_META).read_text())
         used = meta.get("rows_used")
         names = list(meta["arrays"]) if "arrays" in meta else sorted(p.stem for p in folder.glob("*.npy"))
+        expected = {name: meta.get("rows", {}).get(name, used) for name in names}
         int(meta["rows_added"]), int(meta["pos"]), int(meta["n_envs"])
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise _cannot_resume(run_dir, meta_name, _reason(exc)) from None
@@ -308,9 +311,11 @@ def _check_replay(run_dir: Path, folder: Path) -> None:
             rows = len(np.load(folder / f"{name}.npy", mmap_mode="r"))
         except (OSError, ValueError, EOFError) as exc:
             raise _cannot_resume(run_dir, f"{LAST_DIR}/{REPLAY_DIR}/{name}.npy", _reason(exc)) from None
-        if used is not None and rows != used:
+        if expected[name] is not None and rows != expected[name]:
             raise _cannot_resume(
-                run_dir, f"{LAST_DIR}/{REPLAY_DIR}/{name}.npy", f"{rows} rows where {meta_name} says {used}"
+                run_dir,
+                f"{LAST_DIR}/{REPLAY_DIR}/{name}.npy",
+                f"{rows} rows where {meta_name} says {expected[name]}",
             )
 
 

@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from vlmrl.sandbox.captions import Caption, Place, Situation, caption_bank
 from vlmrl.sandbox.evaluate import GoalPair
-from vlmrl.sandbox.train import CaptionTargets, pooled_minilm_features
+from vlmrl.sandbox.train import CaptionTargets
 
 
 def caption_centre_scores(
@@ -36,7 +36,7 @@ def caption_centre_scores(
         weights = targets.bank_targets[:, int(Place.ROAD)]  # (situations, captions), rows sum to 1
         centres = F.normalize(weights @ bank, dim=-1)
         texts = [text for pair in goals for text in (pair.positive, pair.negative)]
-        prompts = F.normalize(model.text.proj(pooled_minilm_features(model, tokenizer, texts, False)), dim=-1)
+        prompts = F.normalize(model.encode_text(tokenizer(texts)).float(), dim=-1)  # as SandboxEncoder does
         sims = centres @ prompts.T  # (situations, 2 * pairs)
     scores = alpha * sims[:, 0::2] - (1.0 - alpha) * sims[:, 1::2]
     return {

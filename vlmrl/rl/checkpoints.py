@@ -34,9 +34,7 @@ BEST_DIR = "best"
 CHECKPOINTS_DIR = "checkpoints"
 MODEL_FILE = "model.zip"
 TRAINER_FILE = "trainer.json"  # in last/: the episode tracker's state and the training clock
-REPLAY_DIR = (
-    "replay_buffer"  # in last/ (SAC): one .npy per array and buffer.json (LabelledReplayBuffer.save_to)
-)
+REPLAY_DIR = "replay_buffer"  # in last/ (SAC): LabelledReplayBuffer.save_to's .npy files and buffer.json
 REPLAY_META = "buffer.json"
 STEP_FILE = re.compile(r"^model_(\d+)_steps\.zip$")
 OLD_SUFFIX = ".old"  # `last.old/`: the previous folder while `replace_folder` swaps a new one in

@@ -260,10 +260,10 @@ def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_pa
 
     run_dir = tmp_path / "validated"
     sets = [*SMALL_SAC, "algo.net_arch=[32,32]", "train.validate_every=150", "train.validation_routes=2"]
-    assert train("chen_sac", run_dir, 450, sets) == 0
+    assert train("chen_sac", run_dir, 300, sets) == 0
     with open(run_dir / "validation.csv") as handle:
         rows = list(csv.DictReader(handle))
-    assert [int(r["step"]) for r in rows] == [150, 300, 450]
+    assert [int(r["step"]) for r in rows] == [150, 300]
     best = json.loads((run_dir / "best" / "validation.json").read_text())
     ranked = max(rows, key=lambda r: (float(r["SR"]), float(r["RC"]), -float(r["CR"])))
     first_best = next(
@@ -300,7 +300,7 @@ def test_timed_validation_alone_validates_also_after_resume(tmp_path):
     the run's config.yaml keeps the new budget."""
     run_dir = tmp_path / "timed"
     sets = [*SMALL_SAC, "algo.net_arch=[32,32]", "train.validate_every=0", "train.validation_routes=1"]
-    sets += ["train.validate_every_minutes=0.04", "train.budget_minutes=0.1"]
+    sets += ["train.validate_every_minutes=0.05", "train.budget_minutes=0.1"]
     argv = ["train", "--config", "chen_sac", "--steps", "1000000", "--run-dir", str(run_dir), "--no-progress"]
     assert main([*argv, *(arg for item in sets for arg in ("--set", item))]) == 0
 

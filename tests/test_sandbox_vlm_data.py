@@ -355,3 +355,45 @@ def test_pedestrian_aucs_rank_a_hit_walker_above_a_crossing_one():
         aucs["auc_hit_vs_clear"] == aucs["auc_imminent_vs_crossing"] == aucs["auc_imminent_vs_clear"] == 1.0
     )
     assert aucs["auc_hit_vs_sidewalk"] == pytest.approx(1.0)
+
+
+def _snapshot_with_one_car(ego_speed_ms: float, car_xy: tuple[float, float], car_speed_ms: float):
+    from vlmrl.core.world import VehicleControl, WorldSnapshot
+
+    half = np.array([2.2, 1.0])
+    return WorldSnapshot(
+        time_s=0.0,
+        frame=0,
+        ego_xy=np.array([10.0, 20.0]),
+        ego_yaw_rad=np.pi / 2,  # facing +y
+        ego_speed_ms=ego_speed_ms,
+        ego_velocity=np.array([0.0, ego_speed_ms]),
+        ego_control=VehicleControl(),
+        ego_extent=half,
+        actor_ids=np.array([1]),
+        actor_xy=np.array([[10.0 + car_xy[0], 20.0 + car_xy[1]]]),
+        actor_yaw_rad=np.array([np.pi / 2]),
+        actor_speed_ms=np.array([car_speed_ms]),
+        actor_extent=half[None],
+        collisions=[],
+        off_road=False,
+        signals=np.zeros(0, np.int64),
+    )
+
+
+@pytest.mark.parametrize(
+    ("ego_speed_ms", "car_xy", "car_speed_ms", "queued"),
+    [
+        (0.0, (0.0, 6.5), 0.0, True),  # 2.1 m bumper to bumper, both standing
+        (0.0, (0.8, 10.0), 0.2, True),  # 5.6 m, a little off the lane centre, creeping
+        (0.0, (0.0, 11.0), 0.0, False),  # 6.6 m: room to roll up
+        (0.0, (0.0, 6.5), 3.0, False),  # the car ahead drives off
+        (2.0, (0.0, 6.5), 0.0, False),  # the ego still rolls: an approach, not a queue
+        (0.0, (3.5, 6.5), 0.0, False),  # the next lane
+        (0.0, (0.0, -6.5), 0.0, False),  # behind the ego
+    ],
+)
+def test_a_standing_car_just_ahead_in_the_lane_is_a_queue(ego_speed_ms, car_xy, car_speed_ms, queued):
+    from vlmrl.sandbox.evaluate import stands_in_a_queue
+
+    assert stands_in_a_queue(_snapshot_with_one_car(ego_speed_ms, car_xy, car_speed_ms)) is queued

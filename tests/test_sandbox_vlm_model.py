@@ -178,11 +178,17 @@ def test_eval_rollouts_score_real_crashes_and_close_autopilot_traffic(capsys):
         "clear",
         "safe_traffic",
         "close_traffic",
+        "queued_ahead",
     }
     assert result["rollout_frames"]["collision"] == 1
     assert result["rollout_frames"]["imminent"] <= result["rollout_frames"]["last_second"] <= 15
     paper = result["pairs"][0]
-    for key in ("auc_vs_close_traffic", "auc_imminent_vs_close_traffic", "auc_last_second_vs_close_traffic"):
+    for key in (
+        "auc_vs_close_traffic",
+        "auc_imminent_vs_close_traffic",
+        "auc_last_second_vs_close_traffic",
+        "auc_queued_ahead_vs_close_traffic",
+    ):
         assert key in paper["rollouts"]
     bands = paper["rollouts"]["last_second_by_ego_speed"]
     assert [b["speed_kmh"] for b in bands] == [[0, 30], [30, 50], [50, 70], [70, None]]

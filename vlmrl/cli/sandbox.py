@@ -241,6 +241,12 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"CLG score 0.5 (sim_pos - sim_neg) of pair {first['name']!r}, 5th / 50th / 95th percentile:")
         for kind, (low, mid, high) in first["rollout_clg_percentiles"].items():
             print(f"  {kind.replace('_', ' '):<14} {low:+.3f} {mid:+.3f} {high:+.3f}")
+        queue_auc = first["rollouts"]["auc_queued_ahead_vs_close_traffic"]
+        print(
+            f"standing in a queue ahead vs close traffic, pair {first['name']!r}: AUC "
+            + ("-" if queue_auc is None else f"{queue_auc:.3f}")
+            + f" ({result['rollout_frames']['queued_ahead']} frames)"
+        )
         print(f"last second vs close traffic by the ego's speed, pair {first['name']!r}:")
         for band in first["rollouts"]["last_second_by_ego_speed"]:
             low, high = band["speed_kmh"]

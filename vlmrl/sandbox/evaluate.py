@@ -43,6 +43,15 @@ IMMINENT_STEPS = 3  # rollout frames before a crash that count as imminent (0.07
 LAST_SECOND_STEPS = 15  # rollout frames of the last second before a crash (imminent ones included)
 # Ego-speed bands (km/h) of the last-second frames' AUC: the first one holds the speeds VLM-RL drives at.
 LAST_SECOND_SPEED_BANDS_KMH = ((0.0, 30.0), (30.0, 50.0), (50.0, 70.0), (70.0, math.inf))
+# A standing queue just ahead: the ego and a vehicle in its lane (centre within 1.5 m sideways) both slower
+# than 0.5 m/s, under 6 m bumper to bumper. The reward should ask for little speed there: on Town02 the
+# policy's crashes were launches into such a car (docs/results). Its frames come from autopilot episodes
+# in dense traffic, one per two wanted crashes, every 3rd step.
+QUEUE_STANDING_MS = 0.5
+QUEUE_LANE_HALF_WIDTH_M = 1.5
+QUEUE_GAP_M = 6.0
+QUEUE_EPISODE_STEPS = 900
+QUEUE_EPISODE_OFFSET = 50_000  # reset seeds seed * 100_000 + this + episode, apart from the crash rollouts'
 PEDESTRIAN_SHARE = 0.1  # frames of each pedestrian situation, as a share of the rendered frames
 PEDESTRIAN_STREAM = 14  # the pedestrian frames' seed stream: (seed, PEDESTRIAN_STREAM)
 PEDESTRIAN_SETS = {
@@ -226,6 +235,41 @@ def rollout_frames(graph, n_collisions: int, seed: int, progress: bool = True) -
     return Rollouts(out, np.array(last_second_speed_kmh, np.float64))
 
 
+def stands_in_a_queue(snap) -> bool:
+    """Whether the ego stands close behind a standing vehicle in its own lane (QUEUE_* above)."""
+    if snap.ego_speed_ms >= QUEUE_STANDING_MS or not len(snap.actor_xy):
+        return False
+    forward = np.array([np.cos(snap.ego_yaw_rad), np.sin(snap.ego_yaw_rad)])
+    offsets = np.asarray(snap.actor_xy, dtype=np.float64) - np.asarray(snap.ego_xy)
+    ahead_m, side_m = offsets @ forward, offsets @ np.array([-forward[1], forward[0]])
+    gap_m = ahead_m - snap.ego_extent[0] - np.asarray(snap.actor_extent)[:, 0]
+    standing = np.asarray(snap.actor_speed_ms) < QUEUE_STANDING_MS
+    in_lane = (ahead_m > 0) & (np.abs(side_m) < QUEUE_LANE_HALF_WIDTH_M)
+    return bool(np.any(standing & in_lane & (gap_m < QUEUE_GAP_M)))
+
+
+def queue_frames(graph, episodes: int, seed: int, progress: bool = True) -> np.ndarray:
+    """uint8 (N, 224, 224, 3) frames of the autopilot standing in a queue (`stands_in_a_queue`), every 3rd
+    step of `episodes` dense-traffic episodes of up to QUEUE_EPISODE_STEPS steps."""
+    from vlmrl.envs.autopilot import Autopilot
+    from vlmrl.envs.driving_env import DrivingEnv
+    from vlmrl.sim.world import SimWorld
+
+    env = DrivingEnv(SimWorld(graph, seed=seed), traffic="dense", seed=seed)
+    pilot, frames = Autopilot(), []
+    for episode in tqdm(
+        range(episodes), desc=f"queues on {graph.name}", unit="episode", disable=not progress
+    ):
+        env.reset(seed=seed * 100_000 + QUEUE_EPISODE_OFFSET + episode)
+        for step in range(QUEUE_EPISODE_STEPS):
+            _, _, terminated, truncated, _ = env.step(pilot(env))
+            if terminated or truncated:
+                break
+            if step % 3 == 0 and stands_in_a_queue(env.snapshot):
+                frames.append(env.vlm_frame().copy())
+    return np.stack(frames) if frames else np.zeros((0, 224, 224, 3), np.uint8)
+
+
 def evaluate(
     encoder: Encoder,
     graph,
@@ -236,7 +280,8 @@ def evaluate(
     rollout_collisions: int = 0,
 ) -> dict:
     """ROC AUC per goal pair on rendered scenes (danger, collisions only, imminent only vs clear; danger
-    vs safe traffic) and, with `rollout_collisions`, on frames of real simulator rollouts."""
+    vs safe traffic) and, with `rollout_collisions`, on frames of real simulator rollouts (and of the
+    autopilot standing in queues)."""
     started = time.perf_counter()
     frames, situations = evaluation_frames(graph, n_frames, seed, progress)
     images = encoder.encode_images(frames)
@@ -254,8 +299,10 @@ def evaluate(
     rollout_sets = {}
     if rollout_collisions:
         rollouts = rollout_frames(graph, rollout_collisions, seed, progress)
+        queued = queue_frames(graph, max(1, rollout_collisions // 2), seed, progress)
         rollout_sets = {
-            kind: encoder.encode_images(f) if len(f) else None for kind, f in rollouts.frames.items()
+            kind: encoder.encode_images(f) if len(f) else None
+            for kind, f in (rollouts.frames | {"queued_ahead": queued}).items()
         }
     results = []
     for pair in goals:
@@ -286,8 +333,8 @@ def evaluate(
 
 def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negative: np.ndarray) -> dict:
     """AUCs of the danger score for danger (collision + imminent), collision and imminent frames against
-    clear-road frames, danger against safe and against close traffic, and imminent and last-second
-    frames against close traffic; a missing set gives None."""
+    clear-road frames, danger against safe and against close traffic, imminent and last-second frames
+    against close traffic, and a standing queue ahead against close traffic; a missing set gives None."""
     score = {k: None if e is None or not len(e) else e @ negative - e @ positive for k, e in sets.items()}
     danger = [score[k] for k in ("collision", "imminent") if score[k] is not None]
     score["danger"] = np.concatenate(danger) if danger else None
@@ -305,6 +352,7 @@ def _danger_aucs(sets: dict[str, np.ndarray | None], positive: np.ndarray, negat
         "auc_vs_close_traffic": auc("danger", "close_traffic"),
         "auc_imminent_vs_close_traffic": auc("imminent", "close_traffic"),
         "auc_last_second_vs_close_traffic": auc("last_second", "close_traffic"),
+        "auc_queued_ahead_vs_close_traffic": auc("queued_ahead", "close_traffic"),
     }
 
 

@@ -73,7 +73,8 @@ def add_eval_parser(subparsers: argparse._SubParsersAction) -> None:
         type=int,
         default=0,
         metavar="N",
-        help="also score frames of real simulator episodes until N vehicle collisions (e.g. 40, ~1 min)",
+        help="also score frames of real simulator episodes until N vehicle collisions, and of N/2 autopilot "
+        "episodes' queues (e.g. 40, a few minutes)",
     )
     parser.add_argument("--device", default="auto", help="auto, cpu, cuda or cuda:N")
     parser.add_argument("--json", action="store_true", help="print one JSON object")

@@ -7,7 +7,8 @@ sim(frame, negative goal) - sim(frame, positive goal), the CLG score with its si
 1 means every danger frame scores above every clear-road frame. `auc_vs_safe_traffic` and, on
 rollouts, `auc_vs_close_traffic` are the harder checks a reward needs too: danger against traffic that
 is not dangerous; `auc_imminent_vs_close_traffic` and `auc_last_second_vs_close_traffic` ask it of the
-frames just before a real crash alone, the ones a reward must slow the car on.
+frames just before a real crash alone, the ones a reward must slow the car on, and
+`auc_queued_ahead_vs_close_traffic` of the autopilot standing close behind a standing car.
 
 Pedestrian frames are rendered besides, from their own seed stream (the frames above stay as they were):
 a walker hit by the ego, one about to be hit, one crossing safely ahead and walkers on the sidewalk.

@@ -211,14 +211,14 @@ def test_replay_buffer_save_and_load_round_trip(tmp_path):
 def episodes_step(step: int, n_envs: int, rng: np.random.Generator):
     """A vector step of episodes 7 steps long (env e's offset by e): obs t, next obs t + 1, and at an
     episode's end a terminal observation unlike the next episode's first (as SB3's VecEnv gives)."""
-    t = step + np.arange(n_envs)
+    t = step + np.arange(n_envs)  # under 250 in these tests, so t + 1 fits the uint8 BEV
     ends = t % 7 == 6
     obs = {
-        key: rng.integers(0, 3, (n_envs, *space.shape)).astype(space.dtype)
+        key: np.broadcast_to(t.reshape(-1, *[1] * len(space.shape)), (n_envs, *space.shape)).astype(
+            space.dtype
+        )
         for key, space in OBS_SPACE.spaces.items()
     }
-    for key in obs:
-        obs[key][:] = (t % 251).reshape(-1, *[1] * (obs[key].ndim - 1))
     next_obs = {key: value + 1 for key, value in obs.items()}
     for key in next_obs:
         next_obs[key][ends] = 200 + rng.integers(0, 3)

@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from vlmrl.core.encoder import Encoder
 from vlmrl.core.errors import UserError
+from vlmrl.core.geometry import to_ego_frame
 from vlmrl.sandbox.captions import COLLISIONS, DANGER, IMMINENT, PEDESTRIANS, Place, Situation
 
 SAFE_TRAFFIC = (Situation.TRAFFIC, Situation.FOLLOWING, Situation.PASSING)
@@ -240,9 +241,8 @@ def stands_in_a_queue(snap) -> bool:
     """Whether the ego stands close behind a standing vehicle in its own lane (QUEUE_* above)."""
     if snap.ego_speed_ms >= QUEUE_STANDING_MS or not len(snap.actor_xy):
         return False
-    forward = np.array([np.cos(snap.ego_yaw_rad), np.sin(snap.ego_yaw_rad)])
-    offsets = np.asarray(snap.actor_xy, dtype=np.float64) - np.asarray(snap.ego_xy)
-    ahead_m, side_m = offsets @ forward, offsets @ np.array([-forward[1], forward[0]])
+    local = to_ego_frame(np.asarray(snap.actor_xy, np.float64), np.asarray(snap.ego_xy), snap.ego_yaw_rad)
+    ahead_m, side_m = local[:, 0], local[:, 1]
     gap_m = ahead_m - snap.ego_extent[0] - np.asarray(snap.actor_extent)[:, 0]
     standing = np.asarray(snap.actor_speed_ms) < QUEUE_STANDING_MS
     in_lane = (ahead_m > 0) & (np.abs(side_m) < QUEUE_LANE_HALF_WIDTH_M)

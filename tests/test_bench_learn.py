@@ -78,4 +78,6 @@ def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
     document = json.loads((tmp_path / "0-chen_sac" / "eval" / "eval.json").read_text())
     assert document["overall"]["SR"] == pytest.approx(run["test"]["SR"])
     assert document["overall"]["episodes"] == 10
+    crashed = {m: n for m, n in document["overall"]["collisions_by_manner"].items() if n["collisions"]}
+    assert run["test"]["collisions_by_manner"] == crashed  # the manners of its vehicle collisions, if any
     assert document["policy"]["checkpoint"]["which"] == "best"

@@ -67,6 +67,8 @@ def test_the_document_holds_records_per_route_results_and_the_summary(first):
     summary = document["summary"][0]
     assert summary["SR"] == 0.0 and summary["CR"] == 0.0 and summary["ICT"] is None  # NaN -> null
     assert summary["ended_by"]["time_limit"] == 1.0
+    assert summary["collisions_by_manner"]["rear_end"] == {"collisions": 0, "partner_standing": 0}
+    assert all(r["collision_manner"] is None for r in empty)
     assert document["driving_score"]["coefficients"]["collisions_vehicle"] == 0.6
     assert "Leaderboard 1.0" in document["driving_score"]["version"]
     assert document["policy"] == {"kind": "autopilot", "checkpoint": None} and document["config"] is None

@@ -160,7 +160,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
         os.sched_setaffinity(0, {job["pin_core"]})
     from vlmrl.eval import protocol
     from vlmrl.eval.protocol import EvalSettings, PolicySpec
-    from vlmrl.metrics import summarize_routes
+    from vlmrl.metrics import collisions_by_manner, summarize_routes
     from vlmrl.rl.checkpoints import resolve_checkpoint
     from vlmrl.rl.training import VALIDATION_FILE, Trainer
 
@@ -207,7 +207,12 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
             str(t): next((p["minutes"] for p in curve if p["SR"] >= t), None) for t in SR_THRESHOLDS
         },
         "tested_checkpoint": checkpoint.which,
-        "test": {k: test[k] for k in ("episodes", "SR", "RC", "CR", "CS", "AS", "DS")},
+        "test": {k: test[k] for k in ("episodes", "SR", "RC", "CR", "CS", "AS", "DS")}
+        | {
+            "collisions_by_manner": {
+                m: n for m, n in collisions_by_manner(records).items() if n["collisions"]
+            }
+        },
     }
 
 

@@ -266,6 +266,7 @@ def run(args: argparse.Namespace) -> int:
             print_table(document["scenarios"]["summary"], document["overall"], ("scenario", "map"), counted)
         else:
             print_table(document["summary"], document["overall"], counted=counted)
+        print_manners(document["overall"]["collisions_by_manner"])
         print(
             f"{timing['episodes']} episodes in {wall_s:.1f} s ({timing['episodes_per_s']} episodes/s, "
             f"{args.jobs} job(s)); DS: leaderboard-1.0-style driving score on "
@@ -275,6 +276,18 @@ def run(args: argparse.Namespace) -> int:
         if videos is not None:
             print_videos(videos, args.video_failures)
     return 0
+
+
+def print_manners(manners: dict[str, dict[str, int]]) -> None:
+    """One line: the vehicle collisions by manner, with how many hit a standing car (none: no line)."""
+    parts = [
+        f"{manner} {n['collisions']}"
+        + (f" (the other car standing: {n['partner_standing']})" if n["partner_standing"] else "")
+        for manner, n in manners.items()
+        if n["collisions"]
+    ]
+    if parts:
+        print("vehicle collisions by manner: " + ", ".join(parts))
 
 
 def print_videos(videos: list[dict], folder: Path) -> None:

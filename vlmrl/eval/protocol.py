@@ -57,6 +57,7 @@ from vlmrl.metrics import (
     SUCCESS_RADIUS_M,
     RouteEpisode,
     RouteEpisodeAccumulator,
+    collisions_by_manner,
     route_termination_shares,
     summarize_routes,
 )
@@ -363,7 +364,7 @@ class EpisodeRunner:
             if on_step is not None:
                 on_step(env, obs, info)
             state = info["state"]
-            record.step(state, info.get("red_lights_run", 0))
+            record.step(state, info.get("red_lights_run", 0), env.snapshot)
             if terminated or truncated:
                 termination = info["termination"]
             elif abs(float(state.lateral_offset_m)) > ROUTE_DEVIATION_M:
@@ -449,8 +450,15 @@ def run_tasks(
     return records  # type: ignore[return-value]
 
 
-def _summary_row(records: list[RouteEpisode], **keys: Any) -> dict[str, Any]:
-    return {**keys, **summarize_routes(records), "ended_by": route_termination_shares(records)}
+def summary_row(records: list[RouteEpisode], **keys: Any) -> dict[str, Any]:
+    """One row of eval.json's summaries: the `keys` that name the cell, its metrics, how its episodes
+    ended and its vehicle collisions by manner."""
+    return {
+        **keys,
+        **summarize_routes(records),
+        "ended_by": route_termination_shares(records),
+        "collisions_by_manner": collisions_by_manner(records),
+    }
 
 
 def evaluation_document(
@@ -466,11 +474,11 @@ def evaluation_document(
     for name in settings.maps:
         for density in settings.traffic:
             cell = [r for r in records if r.map == name and r.traffic == density]
-            summary.append(_summary_row(cell, map=name, traffic=density))
+            summary.append(summary_row(cell, map=name, traffic=density))
             for route in routes[name]:
                 mine = [r for r in cell if r.route_index == route["index"]]
                 per_route.append(
-                    _summary_row(
+                    summary_row(
                         mine,
                         map=name,
                         traffic=density,
@@ -499,7 +507,7 @@ def evaluation_document(
         },
         "routes": routes,
         "summary": summary,
-        "overall": _summary_row(records),
+        "overall": summary_row(records),
         "per_route": per_route,
         "records": [r.to_dict() for r in records],
         "config": config,

@@ -21,8 +21,9 @@ from vlmrl.eval.protocol import (
     episode_seed,
     evaluation_document,
     json_ready,
+    summary_row,
 )
-from vlmrl.metrics import SUCCESS_RADIUS_M, RouteEpisode, route_termination_shares, summarize_routes
+from vlmrl.metrics import SUCCESS_RADIUS_M, RouteEpisode
 from vlmrl.scenarios import WALKER_SCENARIOS
 
 
@@ -137,15 +138,9 @@ def scenario_document(
                     and (r.scenario, r.map, r.traffic) == (name, map_name, density)
                 ]
                 if cell:
+                    row = summary_row(list[RouteEpisode](cell), scenario=name, map=map_name, traffic=density)
                     rows.append(
-                        {
-                            "scenario": name,
-                            "map": map_name,
-                            "traffic": density,
-                            **summarize_routes(list[RouteEpisode](cell)),
-                            "ended_by": route_termination_shares(list[RouteEpisode](cell)),
-                            "event_rate": float(np.mean([bool(r.outcome.get("event")) for r in cell])),
-                        }
+                        row | {"event_rate": float(np.mean([bool(r.outcome.get("event")) for r in cell]))}
                     )
     document["scenarios"] = json_ready({"names": list(spots), "spots": spots, "summary": rows})
     return document

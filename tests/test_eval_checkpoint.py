@@ -93,8 +93,8 @@ def test_failed_episodes_of_a_checkpoint_are_recorded_on_video(run_dir, tmp_path
     ]
     assert failed  # 300 training steps and 120 evaluation steps reach no goal
     listed = printed["failure_videos"]
-    assert [(v["route_index"], v["termination"]) for v in listed] == [
-        (r["route_index"], r["termination"]) for r in failed
+    assert [(v["route_index"], v["termination"], v["collision_manner"]) for v in listed] == [
+        (r["route_index"], r["termination"], r["collision_manner"]) for r in failed
     ]
     assert all(v["same_as_evaluated"] and Path(v["video"]).parent == videos for v in listed)
     before = {path.name: path.read_bytes() for path in videos.iterdir()}

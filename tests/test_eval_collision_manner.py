@@ -3,6 +3,8 @@ its first contact: by hand on constructed snapshots, and on real crashes of the 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -153,3 +155,20 @@ def test_eval_prints_the_manners_in_one_line(capsys):
     assert capsys.readouterr().out == (
         "vehicle collisions by manner: rear_end 3 (the other car standing: 2), angle 1\n"
     )
+
+
+def test_the_failure_video_list_names_a_collisions_manner(capsys):
+    from vlmrl.cli.eval import print_videos
+
+    video = {"video": "v/route_5.mp4", "termination": "collision", "same_as_evaluated": True}
+    print_videos(
+        [
+            video | {"collision_manner": "rear_end", "collision_partner_standing": True},
+            video | {"collision_manner": None, "collision_partner_standing": None, "termination": "stalled"},
+        ],
+        Path("v"),
+    )
+    assert capsys.readouterr().out.splitlines()[1:] == [
+        "  v/route_5.mp4  collision (rear_end, the other car standing)",
+        "  v/route_5.mp4  stalled",
+    ]

@@ -295,7 +295,10 @@ def print_videos(videos: list[dict], folder: Path) -> None:
     print(f"{len(videos)} failed episode(s) recorded in {folder}")
     for video in videos:
         flag = "" if video["same_as_evaluated"] else "  (the replay differed from the evaluated episode)"
-        print(f"  {video['video']}  {video['termination']}{flag}")
+        manner = video["collision_manner"]
+        if manner is not None:
+            manner = f" ({manner}{', the other car standing' if video['collision_partner_standing'] else ''})"
+        print(f"  {video['video']}  {video['termination']}{manner or ''}{flag}")
 
 
 def pick(document: dict) -> dict:

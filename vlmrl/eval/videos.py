@@ -32,7 +32,8 @@ def record_failures(
     progress: bool = True,
 ) -> list[dict[str, Any]]:
     """Drive every unsuccessful task again in this process and write its video into `out`; per video its
-    path, the episode's termination and whether the replay matched the evaluated record."""
+    path, the episode's termination (with a vehicle collision's manner) and whether the replay matched the
+    evaluated record."""
     from tqdm import tqdm
 
     from vlmrl.envs.video import VideoWriter
@@ -53,6 +54,8 @@ def record_failures(
                     "route_index": task.route_index,
                     "seed": task.seed,
                     "termination": record.termination,
+                    "collision_manner": record.collision_manner,
+                    "collision_partner_standing": record.collision_partner_standing,
                     "same_as_evaluated": replay == record,
                 }
             )

@@ -262,3 +262,57 @@ def test_eval_table_counts_red_lights_and_pedestrian_hits_where_measured(tmp_pat
     assert header.split()[-2:] == ["event", "ped"] and line.split()[-2:] == ["1.00", "0"], done.stdout
     measured = json.loads((out / "eval.json").read_text())["driving_score"]["not_measured"]
     assert "collisions_pedestrian" not in measured and "red_light" in measured  # the preset's own walkers
+
+
+def test_queue_ahead_has_spots_on_the_towns():
+    for town in ("grid_small", str(shared_map_path("Town01")), str(shared_map_path("Town02"))):
+        env = make_scenario_env("queue_ahead", town, seed=0)
+        try:
+            assert len(env.spots) >= 10, town
+            assert all(spot.actor_s == 25.0 and len(spot.actor_lanes) >= 2 for spot in env.spots)
+        finally:
+            env.close()
+
+
+def test_autopilot_waits_behind_the_queued_car_and_follows_it_on_town02():
+    from vlmrl.scenarios.queue_ahead import WAIT_S
+
+    env = make_scenario_env("queue_ahead", str(shared_map_path("Town02")), seed=0)
+    try:
+        for spot in range(0, len(env.spots), 4):
+            _, info = drive(env, seed=spot, spot=spot)
+            outcome = info["scenario"]
+            assert info["termination"] == "route_end" and not bool(info["state"].collided), info
+            assert outcome["event"] and outcome["approach_speed_kmh"] > 5.0, outcome  # it came up at speed
+            assert 1.0 < outcome["min_gap_m"] < 5.0, outcome  # and stopped a few metres behind
+            assert outcome["drove_on_at_s"] - outcome["reached_at_s"] == pytest.approx(WAIT_S, abs=0.1)
+    finally:
+        env.close()
+
+
+def test_a_driver_that_never_brakes_runs_into_the_back_of_the_standing_car():
+    from vlmrl.metrics import RouteEpisodeAccumulator
+
+    env = make_scenario_env("queue_ahead", "grid_small", seed=0)
+    try:
+        for spot in (0, 9):
+            env.reset(seed=spot, options={"spot": spot})
+            pilot, record = Autopilot(), RouteEpisodeAccumulator()
+            for _ in range(1500):
+                action = pilot(env)
+                action[1] = np.clip(0.5 * (CRUISE_MS - env.snapshot.ego_speed_ms), -1.0, 1.0)
+                _, _, terminated, truncated, info = env.step(action)
+                record.step(info["state"], snapshot=env.snapshot)
+                if terminated or truncated:
+                    break
+            where = {"map": "grid_small", "traffic": "empty", "seed": 0, "route_index": spot, "repeat": 0}
+            spot_route = {
+                "start": env.spot.start,
+                "goal": env.spot.goal,
+                "route_length_m": env.spot.route_length_m,
+            }
+            episode = record.finish(info["termination"], **where, **spot_route, episode_seed=spot)
+            assert episode.collision_kind == "vehicle" and episode.collision_manner == "rear_end", episode
+            assert episode.collision_partner_standing and info["scenario"]["drove_on_at_s"] is None
+    finally:
+        env.close()

@@ -10,7 +10,12 @@ from __future__ import annotations
 from vlmrl.core.errors import UserError
 
 ALL = "all"
-SCENARIO_NAMES = ("cut_in", "red_light_runner", "pedestrian_behind_parked_car")  # registry.SCENARIOS's order
+SCENARIO_NAMES = (  # registry.SCENARIOS's order
+    "cut_in",
+    "red_light_runner",
+    "pedestrian_behind_parked_car",
+    "queue_ahead",
+)
 # Presets whose own script puts walkers: their pedestrian collisions count whatever env.pedestrians.
 WALKER_SCENARIOS = ("pedestrian_behind_parked_car",)
 

@@ -10,11 +10,12 @@ from vlmrl.scenarios.base import Scenario
 from vlmrl.scenarios.cut_in import CutIn
 from vlmrl.scenarios.env import ScenarioEnv
 from vlmrl.scenarios.pedestrian_behind_parked_car import PedestrianBehindParkedCar
+from vlmrl.scenarios.queue_ahead import QueueAhead
 from vlmrl.scenarios.red_light_runner import RedLightRunner
 from vlmrl.sim.world import SimWorld
 
 SCENARIOS: dict[str, type[Scenario]] = {
-    cls.name: cls for cls in (CutIn, RedLightRunner, PedestrianBehindParkedCar)
+    cls.name: cls for cls in (CutIn, RedLightRunner, PedestrianBehindParkedCar, QueueAhead)
 }
 assert tuple(SCENARIOS) == SCENARIO_NAMES, "vlmrl.scenarios.SCENARIO_NAMES must list the registry"
 assert tuple(n for n, c in SCENARIOS.items() if c.scripted_walkers) == WALKER_SCENARIOS, (

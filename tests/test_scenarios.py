@@ -302,7 +302,7 @@ def test_a_driver_that_never_brakes_runs_into_the_back_of_the_standing_car():
                 action = pilot(env)
                 action[1] = np.clip(0.5 * (CRUISE_MS - env.snapshot.ego_speed_ms), -1.0, 1.0)
                 _, _, terminated, truncated, info = env.step(action)
-                record.step(info["state"], snapshot=env.snapshot)
+                record.step(info["state"], manner=info.get("collision_manner"))
                 if terminated or truncated:
                     break
             where = {"map": "grid_small", "traffic": "empty", "seed": 0, "route_index": spot, "repeat": 0}

@@ -92,6 +92,8 @@ def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny
         "labeller/lag_steps",
         "semantic/score_mean",
         "ended_by/off_route",
+        "collided_by/rear_end",
+        "collided_by/partner_standing",
     ):
         assert key in rows[-1]
     assert "train/critic_loss" in rows[-1] and rows[-1]["train/critic_loss"] != ""

@@ -11,20 +11,21 @@ Evaluation on fixed routes (`RouteEpisode`, `summarize_routes`): the same metric
 of the route driven (clipped at 1), TD summed over one pass of the routes (as the reference), SR the
 fraction of episodes ending within 5 m of the route's final waypoint, and, computed on our simulator,
 a CARLA-Leaderboard-1.0-style driving score (route completion x infraction penalty), infractions per
-km, arrival rate and strict success. docs/metrics.md gives every formula and its source. A vehicle
-collision also records its manner (`collision_manner`: rear-end, angle, ...) and whether the car hit stood.
+km, arrival rate and strict success. docs/metrics.md gives every formula and its source. Both kinds of
+record keep a vehicle collision's manner (rear-end, angle, ...: the env's info["collision_manner"]) and
+whether the car hit stood; `collisions_by_manner` counts them.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
-from vlmrl.core.geometry import to_ego_frame, wrap_angle
+from vlmrl.core.collision_manner import COLLISION_MANNERS, Manner
 from vlmrl.core.state import CollisionKind, DrivingState, Termination
-from vlmrl.core.world import WorldSnapshot
 
 METRIC_NAMES = ("AS", "RC", "TD", "CS", "CR", "ICT", "DCF", "TCF")
 MIN_DISTANCE_KM = 1e-3
@@ -42,6 +43,8 @@ class EpisodeRecord:
     collision_speed_kmh: float
     inter_collision_steps: float  # NaN without a collision
     termination: int
+    collision_manner: str | None = None  # a COLLISION_MANNERS name for a vehicle collision, else None
+    collision_partner_standing: bool | None = None  # the car hit stood; None if unknown or no collision
 
     def to_dict(self) -> dict:
         """The record as a plain dict (for trainer.json)."""
@@ -61,14 +64,17 @@ class EpisodeAccumulator:
         self.speed_sum = 0.0
         self.collision_speed_kmh: float | None = None  # of the episode's first collision
         self.inter_collision_steps = float("nan")
+        self.manner: Manner | None = None  # of the episode's first collision, when it hit a vehicle
 
-    def step(self, state: DrivingState, done: bool) -> EpisodeRecord | None:
-        """Add one step; the finished episode's record when `done`, else None."""
+    def step(self, state: DrivingState, done: bool, manner: Manner | None = None) -> EpisodeRecord | None:
+        """Add one step (`manner`: the step's info["collision_manner"], if any); the finished episode's
+        record when `done`, else None."""
         self.total_steps += 1
         self.steps += 1
         self.speed_sum += float(state.speed_kmh)
         if bool(state.collided) and self.collision_speed_kmh is None:
             self.collision_speed_kmh = float(state.collision_speed_kmh)
+            self.manner = manner
             self.inter_collision_steps = float(self.total_steps - self.last_collision_step)
             self.last_collision_step = self.total_steps
         if not done:
@@ -82,6 +88,8 @@ class EpisodeAccumulator:
             collision_speed_kmh=self.collision_speed_kmh or 0.0,
             inter_collision_steps=self.inter_collision_steps,
             termination=int(state.termination),
+            collision_manner=self.manner[0] if self.manner is not None else None,
+            collision_partner_standing=self.manner[1] if self.manner is not None else None,
         )
         self._reset_episode()
         return record
@@ -221,47 +229,24 @@ class RouteEpisode:
         return asdict(self)
 
 
-# The manner of a vehicle collision, after the manner-of-collision classes of crash reports (NHTSA's
-# MMUCC: front-to-rear, front-to-front, angle, sideswipe), told from the ego's side: "rear_end" is the
-# ego running into the back of the car ahead, "rear_ended" a car running into the ego's back. It comes
-# from where the car hit stands in the ego's frame and how it heads at the first contact.
-COLLISION_MANNERS = ("rear_end", "rear_ended", "sideswipe", "head_on", "angle", "unknown")
-SAME_DIRECTION_RAD = float(np.deg2rad(30.0))  # headings this close (or this close to opposite) run along
-STANDING_MS = 0.3  # the car hit was standing below this speed (about 1 km/h)
-
-
-def collision_manner(snapshot: WorldSnapshot) -> tuple[str, bool | None] | None:
-    """(manner, whether the car hit stood) of the step's first vehicle contact; None without one.
-    "unknown" (and None) when the partner is not among the snapshot's vehicles."""
-    partners = [e.other_id for e in snapshot.collisions if e.other_kind == CollisionKind.VEHICLE]
-    if not partners:
-        return None
-    found = np.flatnonzero(np.asarray(snapshot.actor_ids) == partners[0])
-    if not len(found):
-        return "unknown", None
-    i = int(found[0])
-    xy = np.asarray(snapshot.actor_xy, np.float64)[i : i + 1]
-    ahead_m, side_m = to_ego_frame(xy, np.asarray(snapshot.ego_xy, np.float64), snapshot.ego_yaw_rad)[0]
-    heading_rad = abs(float(wrap_angle(float(snapshot.actor_yaw_rad[i]) - snapshot.ego_yaw_rad)))
-    standing = bool(float(snapshot.actor_speed_ms[i]) < STANDING_MS)
-    if SAME_DIRECTION_RAD <= heading_rad <= np.pi - SAME_DIRECTION_RAD:
-        return "angle", standing
-    if abs(side_m) >= abs(ahead_m):
-        return "sideswipe", standing
-    if heading_rad > np.pi - SAME_DIRECTION_RAD:
-        return "head_on", standing
-    return ("rear_end" if ahead_m > 0 else "rear_ended"), standing
-
-
-def collisions_by_manner(records: list[RouteEpisode]) -> dict[str, dict[str, int]]:
-    """Per COLLISION_MANNERS name: how many of `records` ended a vehicle collision that way, and in how
-    many of those the car hit stood (a queue run into, say)."""
+def collisions_by_manner(records: Sequence[RouteEpisode | EpisodeRecord]) -> dict[str, dict[str, int]]:
+    """Per COLLISION_MANNERS name: how many of `records` (evaluation or training episodes) had their
+    vehicle collision that way, and in how many of those the car hit stood (a queue run into, say)."""
     counts = {manner: {"collisions": 0, "partner_standing": 0} for manner in COLLISION_MANNERS}
     for record in records:
         if record.collision_manner is not None:
             counts[record.collision_manner]["collisions"] += 1
             counts[record.collision_manner]["partner_standing"] += bool(record.collision_partner_standing)
     return counts
+
+
+def manner_shares(records: Sequence[RouteEpisode | EpisodeRecord]) -> dict[str, float]:
+    """The fraction of `records` whose vehicle collision had each manner, and (`partner_standing`) whose
+    car hit stood, whatever the manner (NaN without records): which crashes a collision rate is made of."""
+    counts = collisions_by_manner(records)
+    shares = {m: n["collisions"] / len(records) if records else float("nan") for m, n in counts.items()}
+    standing = sum(n["partner_standing"] for n in counts.values())
+    return shares | {"partner_standing": standing / len(records) if records else float("nan")}
 
 
 def route_completion(routes_completed: float) -> float:
@@ -312,16 +297,14 @@ class RouteEpisodeAccumulator:
         self.speed_sum = 0.0
         self.off_route_m = 0.0
         self.collision: tuple[int, float, int] | None = None  # kind, speed km/h, step of the first one
-        self.manner: tuple[str, bool | None] | None = None  # collision_manner of the first one
+        self.manner: Manner | None = None  # info["collision_manner"] of the first one
         self.red_lights_run = 0
         self.state: DrivingState | None = None
 
-    def step(
-        self, state: DrivingState, red_lights_run: int = 0, snapshot: WorldSnapshot | None = None
-    ) -> None:
+    def step(self, state: DrivingState, red_lights_run: int = 0, manner: Manner | None = None) -> None:
         """Add one step of the evaluation episode; `red_lights_run` is the env's count so far in the
-        episode (its info["red_lights_run"], 0 with traffic lights off); the step's `snapshot` gives a
-        vehicle collision its manner."""
+        episode (its info["red_lights_run"], 0 with traffic lights off), `manner` the step's
+        info["collision_manner"] (on a vehicle collision)."""
         self.steps += 1
         self.red_lights_run = max(self.red_lights_run, int(red_lights_run))
         self.speed_sum += float(state.speed_kmh)
@@ -329,8 +312,7 @@ class RouteEpisodeAccumulator:
             self.off_route_m += float(state.distance_step_m)
         if bool(state.collided) and self.collision is None:
             self.collision = (int(state.collision_kind), float(state.collision_speed_kmh), self.steps)
-            if snapshot is not None:
-                self.manner = collision_manner(snapshot)
+            self.manner = manner
         self.state = state
 
     def finish(self, termination: str, **where) -> RouteEpisode:

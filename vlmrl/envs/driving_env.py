@@ -18,7 +18,9 @@ stop-line channel, and each red light the ego runs is counted once per episode i
 see `envs.lights`); `obey` (also ends the episode with Termination.RED_LIGHT on the first one).
 Pedestrians (`pedestrians` N > 0): N walkers in the world (`World.set_pedestrians`), a pedestrian BEV
 channel and walkers in the VLM frame; hitting one is a collision of kind PEDESTRIAN (it ends the
-episode like any collision and outranks a vehicle hit on the same step).
+episode like any collision and outranks a vehicle hit on the same step). On the step of a vehicle
+collision, `info["collision_manner"]` says how it happened (`core.collision_manner`: rear_end, angle, ...,
+and whether the car hit stood).
 
 Actions: (steer, throttle/brake) in [-1, 1]^2, values outside are clipped to the box; a NaN or
 infinite action raises ValueError before anything moves (it would silently corrupt the world).
@@ -42,6 +44,7 @@ import gymnasium as gym
 import numpy as np
 
 from vlmrl.config import TRAFFIC_LIGHT_MODES
+from vlmrl.core.collision_manner import collision_manner
 from vlmrl.core.errors import UserError
 from vlmrl.core.geometry import box_corners, to_ego_frame, wrap_angle
 from vlmrl.core.graph import LaneGraph
@@ -517,6 +520,8 @@ class DrivingEnv(gym.Env):
 
     def _info(self, done: bool) -> dict[str, Any]:
         info: dict[str, Any] = {"state": self.state}
+        if bool(self.state.collided) and int(self.state.collision_kind) == CollisionKind.VEHICLE:
+            info["collision_manner"] = collision_manner(self.snapshot)
         if self._red_lights is not None:
             info["red_lights_run"] = len(self._red_lights_run)
         if done:

@@ -364,7 +364,7 @@ class EpisodeRunner:
             if on_step is not None:
                 on_step(env, obs, info)
             state = info["state"]
-            record.step(state, info.get("red_lights_run", 0), env.snapshot)
+            record.step(state, info.get("red_lights_run", 0), info.get("collision_manner"))
             if terminated or truncated:
                 termination = info["termination"]
             elif abs(float(state.lateral_offset_m)) > ROUTE_DEVIATION_M:

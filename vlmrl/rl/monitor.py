@@ -24,7 +24,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 
-from vlmrl.metrics import EpisodeAccumulator, EpisodeRecord, summarize, termination_shares
+from vlmrl.metrics import EpisodeAccumulator, EpisodeRecord, manner_shares, summarize, termination_shares
 from vlmrl.rl.buffers import STATE_INFO_KEY
 from vlmrl.rl.labeller import RewardLabeller
 
@@ -60,7 +60,7 @@ class EpisodeTracker:
         """Feed one vector step's infos; the episodes that finished on it."""
         finished = []
         for accumulator, info, done in zip(self.accumulators, infos, dones, strict=True):
-            record = accumulator.step(info[STATE_INFO_KEY], bool(done))
+            record = accumulator.step(info[STATE_INFO_KEY], bool(done), info.get("collision_manner"))
             if record is not None:
                 finished.append(record)
         self.recent.extend(finished)
@@ -304,8 +304,11 @@ class TrainingCallback(BaseCallback):
         for key, value in self.tracker.metrics().items():
             record(f"metrics/{key}", value)
         record("metrics/episodes", self.tracker.episodes)
-        for reason, share in termination_shares(list(self.tracker.recent)).items():
+        recent = list(self.tracker.recent)
+        for reason, share in termination_shares(recent).items():
             record(f"ended_by/{reason}", share)
+        for manner, share in manner_shares(recent).items():
+            record(f"collided_by/{manner}", share)
         stats = self.labeller.stats()
         elapsed = max(time.perf_counter() - self.start_time, 1e-9)
         record("labeller/lag_steps", self.lag_steps())

@@ -1,5 +1,6 @@
 """The manner of a vehicle collision (rear-end, rear-ended, sideswipe, head-on, angle) from the snapshot of
-its first contact: by hand on constructed snapshots, and on real crashes of the embedded simulator."""
+its first contact: by hand on constructed snapshots, in the records that count it, and from the env's
+info on real crashes of the embedded simulator."""
 
 from __future__ import annotations
 
@@ -8,14 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from vlmrl.core.collision_manner import COLLISION_MANNERS, collision_manner
 from vlmrl.core.state import CollisionKind
 from vlmrl.core.world import CollisionEvent, VehicleControl, WorldSnapshot
-from vlmrl.metrics import (
-    COLLISION_MANNERS,
-    RouteEpisodeAccumulator,
-    collision_manner,
-    collisions_by_manner,
-)
+from vlmrl.metrics import EpisodeAccumulator, RouteEpisodeAccumulator, collisions_by_manner, manner_shares
 
 EGO_XY = np.array([10.0, 20.0])
 HALF = np.array([2.2, 1.0])  # half length, half width
@@ -80,27 +77,29 @@ def test_records_and_counts_keep_the_first_collisions_manner():
         values["collision_kind"] = np.int64(CollisionKind.VEHICLE if collided else CollisionKind.NONE)
         return DrivingState(**values)
 
-    records = []
-    for manner_xy, yaw, speed in (
-        ((0.0, 4.5), NORTH, 0.0),
-        ((0.0, -4.5), NORTH, 8.0),
-        ((0.0, 4.5), NORTH, 3.0),
-    ):
-        accumulator = RouteEpisodeAccumulator()
-        accumulator.step(state(False), snapshot=contact((0.0, 40.0), NORTH, 0.0, kind=CollisionKind.STATIC))
-        accumulator.step(state(True), snapshot=contact(manner_xy, yaw, speed))
-        accumulator.step(state(True), snapshot=contact((2.0, 1.0), NORTH, 6.0))  # a later contact: ignored
-        records.append(accumulator.finish("collision", **WHERE))
-    assert [(r.collision_manner, r.collision_partner_standing) for r in records] == [
-        ("rear_end", True),
-        ("rear_ended", False),
-        ("rear_end", False),
-    ]
+    records, trained = [], []
+    for car_xy, yaw, speed in (((0.0, 4.5), NORTH, 0.0), ((0.0, -4.5), NORTH, 8.0), ((0.0, 4.5), NORTH, 3.0)):
+        manner = collision_manner(contact(car_xy, yaw, speed))
+        later = collision_manner(contact((2.0, 1.0), NORTH, 6.0))  # a later contact: ignored
+        evaluation, training = RouteEpisodeAccumulator(), EpisodeAccumulator()
+        evaluation.step(state(False))
+        evaluation.step(state(True), manner=manner)
+        evaluation.step(state(True), manner=later)
+        records.append(evaluation.finish("collision", **WHERE))
+        training.step(state(False), done=False)
+        training.step(state(True), done=False, manner=manner)
+        trained.append(training.step(state(True), done=True, manner=later))
+    expected = [("rear_end", True), ("rear_ended", False), ("rear_end", False)]
+    assert [(r.collision_manner, r.collision_partner_standing) for r in records] == expected
+    assert [(r.collision_manner, r.collision_partner_standing) for r in trained] == expected
     counts = collisions_by_manner(records)
-    assert list(counts) == list(COLLISION_MANNERS)
+    assert list(counts) == list(COLLISION_MANNERS) and collisions_by_manner(trained) == counts
     assert counts["rear_end"] == {"collisions": 2, "partner_standing": 1}
     assert counts["rear_ended"] == {"collisions": 1, "partner_standing": 0}
     assert sum(n["collisions"] for n in counts.values()) == 3
+    shares = manner_shares([*trained, training.step(state(False), done=True)])  # and one without a crash
+    assert shares["rear_end"] == 0.5 and shares["rear_ended"] == 0.25 and shares["partner_standing"] == 0.25
+    assert shares["angle"] == 0.0 and np.isnan(manner_shares([])["rear_end"])
 
 
 WHERE = {
@@ -116,7 +115,7 @@ WHERE = {
 }
 
 
-def test_real_crashes_of_a_reckless_ego_get_a_manner():
+def test_real_crashes_of_a_reckless_ego_get_their_manner_from_the_envs_info():
     """The autopilot's steering at full throttle in dense traffic runs into the cars ahead of it."""
     from vlmrl.envs.autopilot import Autopilot
     from vlmrl.worlds import make_env
@@ -130,7 +129,7 @@ def test_real_crashes_of_a_reckless_ego_get_a_manner():
             action = pilot(env)
             action[1] = 1.0
             _, _, terminated, truncated, info = env.step(action)
-            accumulator.step(info["state"], snapshot=env.snapshot)
+            accumulator.step(info["state"], manner=info.get("collision_manner"))
             if terminated or truncated:
                 break
         record = accumulator.finish(info["termination"], **WHERE)

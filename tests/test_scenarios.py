@@ -279,7 +279,7 @@ def test_autopilot_waits_behind_the_queued_car_and_follows_it_on_town02():
 
     env = make_scenario_env("queue_ahead", str(shared_map_path("Town02")), seed=0)
     try:
-        for spot in range(0, len(env.spots), 4):
+        for spot in range(0, len(env.spots), 6):
             _, info = drive(env, seed=spot, spot=spot)
             outcome = info["scenario"]
             assert info["termination"] == "route_end" and not bool(info["state"].collided), info

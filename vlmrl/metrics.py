@@ -222,7 +222,7 @@ class RouteEpisode:
     infractions: list[str] = field(default_factory=list)  # leaderboard kinds, in the order they happened
     red_lights_run: int = 0  # red lights the ego ran (each light once), with env.traffic_lights on
     collision_manner: str | None = None  # a COLLISION_MANNERS name for a vehicle collision, else None
-    collision_partner_standing: bool | None = None  # the car hit stood (below STANDING_MS); None if unknown
+    collision_partner_standing: bool | None = None  # the car hit stood; None if unknown or no collision
 
     def to_dict(self) -> dict:
         """The record as a plain dict (eval.json's `records`)."""

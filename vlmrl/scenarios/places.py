@@ -69,9 +69,14 @@ def route_through(
     return None
 
 
+def driven_lanes(plan: RoutePlan) -> list[int]:
+    """The lanes the route drives, in order, each once (its waypoints' lanes without repeats)."""
+    return [int(lane) for i, lane in enumerate(plan.lanes) if i == 0 or lane != plan.lanes[i - 1]]
+
+
 def takes_lanes(plan: RoutePlan, lanes: tuple[int, ...]) -> bool:
     """Whether the route drives `lanes` one after the other (each lane's waypoints follow the previous')."""
-    driven = [int(lane) for i, lane in enumerate(plan.lanes) if i == 0 or lane != plan.lanes[i - 1]]
+    driven = driven_lanes(plan)
     n = len(lanes)
     return any(tuple(driven[i : i + n]) == lanes for i in range(len(driven) - n + 1))
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from vlmrl.core.graph import LaneGraph
 from vlmrl.scenarios.base import Scenario, Spot
-from vlmrl.scenarios.places import route_distance_to, route_through
+from vlmrl.scenarios.places import driven_lanes, route_distance_to, route_through
 
 BEFORE_M = (20.0, 60.0)  # the ego's start, m before the car's lane
 AFTER_M = (20.0, 100.0)  # its goal, m beyond the car's lane
@@ -46,7 +46,7 @@ class QueueAhead(Scenario):
             if route is None:
                 continue
             start, goal, plan = route
-            driven = [int(x) for i, x in enumerate(plan.lanes) if i == 0 or x != plan.lanes[i - 1]]
+            driven = driven_lanes(plan)
             spots.append(
                 Spot(
                     start=start,

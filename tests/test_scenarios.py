@@ -291,28 +291,11 @@ def test_autopilot_waits_behind_the_queued_car_and_follows_it_on_town02():
 
 
 def test_a_driver_that_never_brakes_runs_into_the_back_of_the_standing_car():
-    from vlmrl.metrics import RouteEpisodeAccumulator
-
     env = make_scenario_env("queue_ahead", "grid_small", seed=0)
     try:
         for spot in (0, 9):
-            env.reset(seed=spot, options={"spot": spot})
-            pilot, record = Autopilot(), RouteEpisodeAccumulator()
-            for _ in range(1500):
-                action = pilot(env)
-                action[1] = np.clip(0.5 * (CRUISE_MS - env.snapshot.ego_speed_ms), -1.0, 1.0)
-                _, _, terminated, truncated, info = env.step(action)
-                record.step(info["state"], manner=info.get("collision_manner"))
-                if terminated or truncated:
-                    break
-            where = {"map": "grid_small", "traffic": "empty", "seed": 0, "route_index": spot, "repeat": 0}
-            spot_route = {
-                "start": env.spot.start,
-                "goal": env.spot.goal,
-                "route_length_m": env.spot.route_length_m,
-            }
-            episode = record.finish(info["termination"], **where, **spot_route, episode_seed=spot)
-            assert episode.collision_kind == "vehicle" and episode.collision_manner == "rear_end", episode
-            assert episode.collision_partner_standing and info["scenario"]["drove_on_at_s"] is None
+            _, info = drive(env, seed=spot, spot=spot, policy="blind")
+            assert info["termination"] == "collision" and info["collision_manner"] == ("rear_end", True), info
+            assert info["scenario"]["drove_on_at_s"] is None  # the car was still standing
     finally:
         env.close()

@@ -3,7 +3,8 @@
 The run trains `--config` until `--minutes` of wall-clock (or `--cpu-minutes` of process CPU) training
 time are spent (validation time is left out of the budget), validates the policy on the map's
 validation routes every `--eval-every-minutes`, keeps the best validated checkpoint, and finally drives
-that checkpoint on the 10 test routes at the training density for each `--test-seeds` seed. The JSON
+that checkpoint on the 10 test routes at the training density for each `--test-seeds` seed (and, with
+`--test-scenarios NAME...`, SCENARIO_EPISODES episodes of each scenario preset on the map). The JSON
 holds the validation curve (minutes, CPU minutes, env and gradient steps, SR/RC/CR), the test metrics,
 the minutes to validation SR 0.5 / 0.8 / 0.9, and the machine's speed on two fixed micro-benchmarks
 with the budget the same work would take on the development machine.
@@ -35,6 +36,8 @@ MAX_STEPS = 100_000_000  # the budget ends the run, not the step count
 # CPU training, so `reference_minutes` scales the budget by this machine's update rate against it.
 REFERENCE_UPDATES_PER_S = 8.7
 RESULT_FILE = "bench_learn.json"
+SCENARIO_EPISODES = 30  # per --test-scenarios preset: evaluation seeds 0..29, each at the spot its seed draws
+SCENARIO_EVAL_DIR = "eval_scenarios"  # in each run folder: the scenario episodes' eval.json
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,6 +67,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--test-seeds", type=int, nargs="+", default=[0, 1, 2], help="evaluation seeds (default 0 1 2)"
     )
     parser.add_argument(
+        "--test-scenarios",
+        nargs="+",
+        default=[],
+        metavar="NAME",
+        help=f"also drive the best checkpoint on these scenario presets ({SCENARIO_EPISODES} episodes each, "
+        "the preset's own traffic, on --map)",
+    )
+    parser.add_argument(
         "--run-dir", type=Path, help="folder for the run folders (default runs/bench-learn-TIME)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -85,6 +96,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         )
     if any(s < 0 for s in args.test_seeds):
         raise UserError(f"--test-seeds must be >= 0, got {args.test_seeds}")
+    if args.test_scenarios:
+        from vlmrl.scenarios import scenario_names
+
+        args.test_scenarios = list(scenario_names(args.test_scenarios))
     root = args.run_dir or Path("runs") / time.strftime("bench-learn-%Y%m%d-%H%M%S")
     check_output_dir(root, "--run-dir", writes=(RESULT_FILE,))
     names = [args.config] if args.vs is None else [args.config, args.vs]
@@ -139,19 +154,78 @@ def _job(args: argparse.Namespace, name: str, root: Path, every: float, index: i
         "seed": args.seed,
         "run_dir": str(root / f"{index}-{Path(name).stem}"),
         "test_seeds": list(args.test_seeds),
+        "test_scenarios": list(args.test_scenarios),
         "pin_core": None if args.vs is None else index % max(os.cpu_count() or 1, 1),
         "progress": not args.no_progress,
     }
 
 
 def _check(job: dict[str, Any]):
-    """(config, validator) of a job, or a UserError: unknown config, bad override, map too small."""
+    """(config, validator) of a job, or a UserError: unknown config, bad override, map too small, a map
+    that cannot host a --test-scenarios preset, scenarios for a CARLA run."""
+    from vlmrl.core.errors import UserError
     from vlmrl.eval.validation import validator
     from vlmrl.rl.training import check_run_dir, resolve_config
 
     config = resolve_config(job["config"], job["sets"], None, MAX_STEPS, job["seed"], None)
     check_run_dir(Path(job["run_dir"]), resume=False)
+    if job["test_scenarios"]:
+        if config.env.world != "sim":
+            raise UserError("--test-scenarios runs on the embedded simulator only: drop it for a CARLA run")
+        _scenario_tasks(job["test_scenarios"], config)
     return config, validator(config)
+
+
+def _scenario_settings(names: list[str], config):
+    """EvalSettings of the scenario test: the run's map, the presets' own densities, SCENARIO_EPISODES
+    seeds, the run's lights and walkers."""
+    from vlmrl.eval.protocol import EvalSettings
+    from vlmrl.eval.scenarios import preset_maps_and_traffic
+
+    return EvalSettings(
+        maps=(config.env.map,),
+        traffic=preset_maps_and_traffic(tuple(names))[1],
+        seeds=tuple(range(SCENARIO_EPISODES)),
+        traffic_lights=config.env.traffic_lights,
+        pedestrians=config.env.pedestrians,
+    )
+
+
+def _scenario_tasks(names: list[str], config):
+    """(tasks, spots) of the scenario test; UserError for a map that cannot host a preset."""
+    from vlmrl.eval.scenarios import plan_scenario_tasks
+
+    return plan_scenario_tasks(tuple(names), _scenario_settings(names, config), traffic_given=False)
+
+
+def _test_on_scenarios(job: dict[str, Any], config, checkpoint, policy) -> list[dict[str, Any]]:
+    """Drive the checkpoint on the --test-scenarios presets; eval.json into SCENARIO_EVAL_DIR, and per
+    preset its metrics, event rate and vehicle collisions by manner."""
+    from vlmrl.eval import protocol
+    from vlmrl.eval.scenarios import scenario_document
+
+    names = job["test_scenarios"]
+    tasks, spots = _scenario_tasks(names, config)
+    started = time.perf_counter()
+    records = protocol.run_tasks(tasks, policy, jobs=1, progress=job["progress"])
+    wall_s = time.perf_counter() - started
+    document = scenario_document(
+        records,
+        _scenario_settings(names, config),
+        spots,
+        policy,
+        checkpoint.describe(),
+        config.model_dump(mode="json"),
+    )
+    protocol.write_evaluation(
+        Path(job["run_dir"]) / SCENARIO_EVAL_DIR, document, protocol.timing_document(records, wall_s, jobs=1)
+    )
+    keys = ("scenario", "traffic", "episodes", "SR", "CR", "CS", "AS", "event_rate")
+    return [
+        {k: row[k] for k in keys}
+        | {"collisions_by_manner": {m: n for m, n in row["collisions_by_manner"].items() if n["collisions"]}}
+        for row in document["scenarios"]["summary"]
+    ]
 
 
 def learn(job: dict[str, Any]) -> dict[str, Any]:
@@ -194,6 +268,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
         protocol.timing_document(records, wall_s, jobs=1),
     )
     test = summarize_routes(records)
+    scenarios = _test_on_scenarios(job, config, checkpoint, policy) if job["test_scenarios"] else None
     return {
         "config": config.name,
         "overrides": job["sets"],
@@ -213,6 +288,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
                 m: n for m, n in collisions_by_manner(records).items() if n["collisions"]
             }
         },
+        "test_scenarios": scenarios,  # None without --test-scenarios
     }
 
 

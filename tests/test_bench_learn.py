@@ -31,6 +31,7 @@ TINY = [
         (["--minutes", "1", "--test-seeds", "-1"], "--test-seeds"),
         (["--minutes", "1", "--set", "train.validation_routes=50"], "out of range"),
         (["--minutes", "1", "--test-scenarios", "nope"], "unknown scenario 'nope'"),
+        (["--minutes", "1", "--test-scenarios", "cut_in", "--set", "env.world=carla"], "simulator only"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv, expected):
@@ -39,6 +40,16 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv,
     err = capsys.readouterr().err.strip()
     assert err.startswith("vlmrl: error:") and expected in err and "\n" not in err
     assert not run_dir.exists()
+
+
+def test_a_map_that_cannot_host_a_test_scenario_is_refused_before_training(tmp_path, capsys):
+    from conftest import straight_road_xodr
+
+    road = tmp_path / "straight.xodr"
+    road.write_text(straight_road_xodr(length_m=300.0))
+    argv = ["bench", "learn", "--minutes", "1", "--map", str(road), "--test-scenarios", "cut_in"]
+    assert main([*argv, "--run-dir", str(tmp_path / "runs"), "--json"]) == 2
+    assert "cannot host scenario 'cut_in'" in capsys.readouterr().err and not (tmp_path / "runs").exists()
 
 
 def test_an_earlier_result_in_the_folder_is_refused_untouched(tmp_path, capsys):

@@ -222,10 +222,14 @@ def _test_on_scenarios(job: dict[str, Any], config, checkpoint, policy) -> list[
     )
     keys = ("scenario", "traffic", "episodes", "SR", "CR", "CS", "AS", "event_rate")
     return [
-        {k: row[k] for k in keys}
-        | {"collisions_by_manner": {m: n for m, n in row["collisions_by_manner"].items() if n["collisions"]}}
+        {k: row[k] for k in keys} | {"collisions_by_manner": _happened(row["collisions_by_manner"])}
         for row in document["scenarios"]["summary"]
     ]
+
+
+def _happened(manners: dict[str, dict[str, int]]) -> dict[str, dict[str, int]]:
+    """The manners of `collisions_by_manner` that at least one collision had (a short JSON)."""
+    return {manner: counts for manner, counts in manners.items() if counts["collisions"]}
 
 
 def learn(job: dict[str, Any]) -> dict[str, Any]:
@@ -283,11 +287,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
         },
         "tested_checkpoint": checkpoint.which,
         "test": {k: test[k] for k in ("episodes", "SR", "RC", "CR", "CS", "AS", "DS")}
-        | {
-            "collisions_by_manner": {
-                m: n for m, n in collisions_by_manner(records).items() if n["collisions"]
-            }
-        },
+        | {"collisions_by_manner": _happened(collisions_by_manner(records))},
         "test_scenarios": scenarios,  # None without --test-scenarios
     }
 

@@ -192,10 +192,11 @@ def _scenario_settings(names: list[str], config):
 
 
 def _scenario_tasks(names: list[str], config):
-    """(tasks, spots) of the scenario test; UserError for a map that cannot host a preset."""
+    """(settings, tasks, spots) of the scenario test; UserError for a map that cannot host a preset."""
     from vlmrl.eval.scenarios import plan_scenario_tasks
 
-    return plan_scenario_tasks(tuple(names), _scenario_settings(names, config), traffic_given=False)
+    settings = _scenario_settings(names, config)
+    return (settings, *plan_scenario_tasks(tuple(names), settings, traffic_given=False))
 
 
 def _test_on_scenarios(job: dict[str, Any], config, checkpoint, policy) -> list[dict[str, Any]]:
@@ -204,14 +205,13 @@ def _test_on_scenarios(job: dict[str, Any], config, checkpoint, policy) -> list[
     from vlmrl.eval import protocol
     from vlmrl.eval.scenarios import scenario_document
 
-    names = job["test_scenarios"]
-    tasks, spots = _scenario_tasks(names, config)
+    settings, tasks, spots = _scenario_tasks(job["test_scenarios"], config)
     started = time.perf_counter()
     records = protocol.run_tasks(tasks, policy, jobs=1, progress=job["progress"])
     wall_s = time.perf_counter() - started
     document = scenario_document(
         records,
-        _scenario_settings(names, config),
+        settings,
         spots,
         policy,
         checkpoint.describe(),

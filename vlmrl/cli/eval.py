@@ -295,10 +295,9 @@ def print_videos(videos: list[dict], folder: Path) -> None:
     print(f"{len(videos)} failed episode(s) recorded in {folder}")
     for video in videos:
         flag = "" if video["same_as_evaluated"] else "  (the replay differed from the evaluated episode)"
-        manner = video["collision_manner"]
-        if manner is not None:
-            manner = f" ({manner}{', the other car standing' if video['collision_partner_standing'] else ''})"
-        print(f"  {video['video']}  {video['termination']}{manner or ''}{flag}")
+        standing = ", the other car standing" if video["collision_partner_standing"] else ""
+        manner = f" ({video['collision_manner']}{standing})" if video["collision_manner"] else ""
+        print(f"  {video['video']}  {video['termination']}{manner}{flag}")
 
 
 def pick(document: dict) -> dict:

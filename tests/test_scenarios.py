@@ -299,3 +299,50 @@ def test_a_driver_that_never_brakes_runs_into_the_back_of_the_standing_car():
             assert info["scenario"]["drove_on_at_s"] is None  # the car was still standing
     finally:
         env.close()
+
+
+def test_blocked_junction_has_spots_on_the_towns_each_crossing_the_egos_path_steeply():
+    from vlmrl.scenarios.blocked_junction import CROSSING_ANGLE_DEG, crossing_point
+
+    for town in ("grid_small", str(shared_map_path("Town01")), str(shared_map_path("Town02"))):
+        env = make_scenario_env("blocked_junction", town, seed=0)
+        try:
+            assert len(env.spots) >= 10, town
+            steep = np.radians(CROSSING_ANGLE_DEG)
+            junction = env.graph.lane_junction
+            for spot in env.spots:
+                car_lane, ego_lane = spot.actor_lanes[0], spot.detail[0]
+                assert steep <= crossing_point(env.graph, car_lane, ego_lane).angle_rad <= np.pi - steep
+                assert junction[car_lane] == junction[ego_lane] >= 0  # two connectors of one junction
+        finally:
+            env.close()
+
+
+def test_autopilot_waits_for_the_car_stopped_across_the_junction_on_town02():
+    from vlmrl.scenarios.blocked_junction import WAIT_S
+
+    env = make_scenario_env("blocked_junction", str(shared_map_path("Town02")), seed=0)
+    try:
+        for spot in range(0, len(env.spots), 6):
+            _, info = drive(env, seed=spot, spot=spot)
+            outcome = info["scenario"]
+            assert info["termination"] == "route_end" and not bool(info["state"].collided), info
+            assert outcome["event"] and outcome["released_at_s"] < outcome["stopped_at_s"], outcome
+            assert outcome["min_gap_m"] > 3.0, outcome  # it stopped well short of the car's side
+            if outcome["reached_at_s"] is not None:
+                assert outcome["drove_on_at_s"] - outcome["reached_at_s"] == pytest.approx(WAIT_S, abs=0.1)
+    finally:
+        env.close()
+
+
+def test_a_driver_that_never_brakes_runs_into_the_side_of_the_car_stopped_across_its_path():
+    env = make_scenario_env("blocked_junction", "grid_small", seed=0)
+    try:
+        for spot in (0, 10):
+            _, info = drive(env, seed=spot, spot=spot, policy="blind")
+            assert info["termination"] == "collision" and info["collision_manner"] == ("angle", True), info
+            outcome = info["scenario"]
+            assert outcome["event"] and 0.0 < outcome["stop_gap_m"] < 10.0, outcome  # it stood just ahead
+            assert outcome["drove_on_at_s"] is None  # and was still standing when hit
+    finally:
+        env.close()

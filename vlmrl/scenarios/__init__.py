@@ -15,6 +15,7 @@ SCENARIO_NAMES = (  # registry.SCENARIOS's order
     "red_light_runner",
     "pedestrian_behind_parked_car",
     "queue_ahead",
+    "blocked_junction",
 )
 # Presets whose own script puts walkers: their pedestrian collisions count whatever env.pedestrians.
 WALKER_SCENARIOS = ("pedestrian_behind_parked_car",)

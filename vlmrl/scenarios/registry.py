@@ -7,6 +7,7 @@ from typing import Any
 from vlmrl.maps import load_map
 from vlmrl.scenarios import SCENARIO_NAMES, WALKER_SCENARIOS, check_scenario_name
 from vlmrl.scenarios.base import Scenario
+from vlmrl.scenarios.blocked_junction import BlockedJunction
 from vlmrl.scenarios.cut_in import CutIn
 from vlmrl.scenarios.env import ScenarioEnv
 from vlmrl.scenarios.pedestrian_behind_parked_car import PedestrianBehindParkedCar
@@ -15,7 +16,7 @@ from vlmrl.scenarios.red_light_runner import RedLightRunner
 from vlmrl.sim.world import SimWorld
 
 SCENARIOS: dict[str, type[Scenario]] = {
-    cls.name: cls for cls in (CutIn, RedLightRunner, PedestrianBehindParkedCar, QueueAhead)
+    cls.name: cls for cls in (CutIn, RedLightRunner, PedestrianBehindParkedCar, QueueAhead, BlockedJunction)
 }
 assert tuple(SCENARIOS) == SCENARIO_NAMES, "vlmrl.scenarios.SCENARIO_NAMES must list the registry"
 assert tuple(n for n, c in SCENARIOS.items() if c.scripted_walkers) == WALKER_SCENARIOS, (

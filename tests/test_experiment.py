@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import shared_map_path
 
 from vlmrl.cli import main
 from vlmrl.experiment import SUITES, build_plan, make_budget, public_suites, run_suite
@@ -61,12 +62,19 @@ def test_dry_run_prints_the_grid_and_writes_nothing(tmp_path, capsys):
     assert main(["experiment", "ablation", "--dry-run", "--seeds", "1", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "not run: VLM-RL-bev" in printed and "env.observation" in printed
-    assert main(["experiment", "towns", "--dry-run", "--seeds", "1", "--out", str(out)]) == 0
-    printed = capsys.readouterr().out
-    assert "vlm_rl-town02-s100" in printed and "Town02.xodr" in printed and "Town01" in printed
     assert main(["experiment", "--list"]) == 0
     listed = capsys.readouterr().out
     assert all(name in listed for name in public_suites()) and "_smoke" not in listed
+    assert not out.exists()
+
+
+def test_towns_dry_run_trains_on_carlas_town02_and_tests_on_town01(tmp_path, capsys):
+    for town in ("Town01", "Town02"):  # the suite's maps: skipped where they are absent
+        shared_map_path(town)
+    out = tmp_path / "towns"
+    assert main(["experiment", "towns", "--dry-run", "--seeds", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "vlm_rl-town02-s100" in printed and "Town02.xodr" in printed and "Town01" in printed
     assert not out.exists()
 
 

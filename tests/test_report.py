@@ -111,7 +111,7 @@ def test_figures_decode_and_index_links_resolve(report):
 
     pngs = sorted(report.rglob("*.png"))
     names = {p.relative_to(report).as_posix() for p in pngs}
-    assert {"curves_steps.png", "curves_minutes.png", "iqm.png"} <= names
+    assert {"curves_steps.png", "curves_minutes.png", "iqm.png", "collisions_by_manner.png"} <= names
     assert len([n for n in names if n.startswith("traces/")]) == 2
     for png in pngs:
         image = matplotlib.image.imread(png)
@@ -129,6 +129,7 @@ def test_figures_decode_and_index_links_resolve(report):
         "test.csv",
         "iqm.md",
         "curves_steps.png",
+        "collisions_by_manner.png",
         "runs.csv",
     ):
         assert name in links

@@ -11,8 +11,9 @@ import pytest
 from scipy import stats as scipy_stats
 
 from vlmrl.config import load_config
+from vlmrl.core.collision_manner import COLLISION_MANNERS
 from vlmrl.report import stats
-from vlmrl.report.curves import group_curve
+from vlmrl.report.curves import group_curve, manner_curves, plot_collision_manners
 from vlmrl.report.runs import Group, Run, group_runs
 from vlmrl.report.tables import Metric, Row, Table, best_rows, fmt, markdown, mean_std
 
@@ -113,6 +114,34 @@ def test_curves_align_seeds_without_extrapolating():
     grid, mean, _, _ = group_curve(group, "metrics/AS", "minutes")
     assert grid.tolist() == pytest.approx([1.0, 2.0, 2.5, 3.0])
     assert group_curve(group, "validation/SR", "steps")[3] == 0
+
+
+def test_collisions_by_manner_average_over_seeds_and_are_drawn_only_where_logged(tmp_path):
+    import matplotlib.image
+
+    def manners(steps, angle, standing):
+        logged = progress(steps, [5.0] * len(steps))
+        for manner in COLLISION_MANNERS:
+            logged[f"collided_by/{manner}"] = np.zeros(len(steps))
+        logged["collided_by/angle"] = np.asarray(angle, dtype=float)
+        logged["collided_by/partner_standing"] = np.asarray(standing, dtype=float)
+        return logged
+
+    a = run("vlm_rl", 0, progress=manners([100, 200], [np.nan, 0.2], [np.nan, 0.1]))
+    b = run("vlm_rl", 1, progress=manners([100, 200], [0.1, 0.4], [0.0, 0.3]))
+    group = Group("VLM-RL", "vlm_rl", "vlm_rl", True, runs=[a, b])
+    grid, means = manner_curves(group)
+    assert grid.tolist() == [100, 200]
+    assert means["angle"].tolist() == pytest.approx([0.1, 0.3])  # a has no finished episode at step 100
+    assert means["partner_standing"].tolist() == pytest.approx([0.0, 0.2])
+    assert means["rear_end"].tolist() == [0.0, 0.0]
+
+    older = Group(
+        "Chen-SAC", "chen_sac", "chen_sac", False, runs=[run("chen_sac", progress=progress([1], [1]))]
+    )
+    assert not len(manner_curves(older)[0]) and plot_collision_manners([older], tmp_path / "none.png") is None
+    png = plot_collision_manners([group, older], tmp_path / "manners.png")
+    assert png is not None and matplotlib.image.imread(png).shape[1] > 400
 
 
 def test_iqm_and_its_bootstrap_interval():

@@ -23,6 +23,7 @@ from vlmrl.report.runs import Group, Run, find_runs, group_runs, load_run
 
 INDEX_FILE = "index.md"
 TRACES_DIR = "traces"
+MANNERS_PNG = "collisions_by_manner.png"
 
 
 @dataclass
@@ -155,6 +156,8 @@ def write(plan: Plan) -> dict[str, Any]:
     for x in ("steps", "minutes"):
         path = curves.plot_learning_curves(plan.groups, x, out / f"curves_{x}.png")
         written["figures"].append(path.name)
+    manners = curves.plot_collision_manners(plan.groups, out / MANNERS_PNG)
+    written["manners"] = manners.name if manners else None
     _say(plan, "learning curves written")
 
     runner = traces.TraceRunner()
@@ -311,6 +314,14 @@ def write_index(plan: Plan, written: dict[str, Any], iqm: tuple) -> Path:
     for name in written["figures"]:
         kind = "env steps" if "steps" in name else "wall-clock minutes"
         lines += [f"Against {kind}: [{name}]({name})", "", f"![learning curves against {kind}]({name})", ""]
+    if written["manners"]:
+        name = written["manners"]
+        lines += [
+            f"Training collisions by manner, against env steps: [{name}]({name})",
+            "",
+            f"![training collisions by manner]({name})",
+            "",
+        ]
     lines += ["## Reward traces", ""]
     if not written["traces"]:
         lines += ["None (`--traces 0`, or no run with a checkpoint).", ""]

@@ -1,8 +1,8 @@
 """Learning curves like the paper's Figs. 6-9: per method a mean line and a ±1 std band over its seeds.
 
 One panel per metric (training AS, RC, TD, CR, CS, DCF, TCF from progress.csv; validation SR from
-validation.csv),
-against env steps or wall-clock minutes. Runs log at their own steps and times, so each run is
+validation.csv), against env steps or wall-clock minutes; and per method its training collisions split by
+manner (progress.csv's `collided_by/*`), against env steps. Runs log at their own steps and times, so each run is
 interpolated onto the union of its group's x values, inside its own logged range only (no
 extrapolation); the mean needs one run at an x, the band two.
 """
@@ -10,10 +10,12 @@ extrapolation); the mean needs one run at an x, the band two.
 from __future__ import annotations
 
 import math
+import textwrap
 from pathlib import Path
 
 import numpy as np
 
+from vlmrl.core.collision_manner import COLLISION_MANNERS
 from vlmrl.report.runs import Group, Run
 
 STEPS = "time/total_timesteps"
@@ -52,6 +54,11 @@ Y_LABELS = {
     VALIDATION_SR: "fraction of routes",
 }
 X_LABELS = {"steps": "env steps", "minutes": "wall-clock minutes"}
+MANNER_METRIC = (
+    "collided_by/{}"  # share of the last 100 training episodes ended by a collision of this manner
+)
+PARTNER_STANDING = "collided_by/partner_standing"  # ... with a car that stood
+MANNER_COLORS = dict(zip(COLLISION_MANNERS, ("C0", "C1", "C2", "C3", "C4", "0.6"), strict=True))
 
 
 def run_series(run: Run, metric: str, x: str) -> tuple[np.ndarray, np.ndarray]:
@@ -161,6 +168,62 @@ def plot_learning_curves(groups: list[Group], x: str, out: Path) -> Path:
         fig.legend(handles, labels, loc="lower center", ncol=legend_columns, fontsize=9, frameon=False)
     fig.suptitle(f"Learning curves: mean ± 1 std over seeds, against {X_LABELS[x]}", fontsize=11)
     fig.tight_layout(rect=(0, bottom, 1, 0.97))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def manner_curves(group: Group) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(env-step grid, mean share over seeds per manner and for partner_standing) of a group's training
+    collisions by manner; an empty grid when no run logged them (runs from before the manners)."""
+    names = (*(MANNER_METRIC.format(m) for m in COLLISION_MANNERS), PARTNER_STANDING)
+    computed = {name: group_curve(group, name, "steps") for name in names}
+    grid = computed[names[0]][0]
+    if not len(grid):
+        return grid, {}
+    means = {name.split("/", 1)[1]: np.interp(grid, c[0], c[1]) for name, c in computed.items() if c[3]}
+    return grid, means
+
+
+def plot_collision_manners(groups: list[Group], out: Path) -> Path | None:
+    """One panel per group: its training collisions by manner stacked against env steps (mean over seeds),
+    the part whose car hit stood dashed over them; returns the PNG, or None when no group logged manners."""
+    curves = [(group, *manner_curves(group)) for group in groups]
+    curves = [c for c in curves if len(c[1])]
+    if not curves:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    columns = min(len(curves), 4)
+    rows = math.ceil(len(curves) / columns)
+    width, height = max(4.6 * columns, 9.2), 3.4 * rows + 1.2  # room for the title and legend over one panel
+    fig, axes = plt.subplots(rows, columns, figsize=(width, height), squeeze=False)
+    for ax, (group, grid, means) in zip(axes.flat, curves, strict=False):
+        ax.stackplot(
+            grid,
+            [means[m] for m in COLLISION_MANNERS],
+            labels=COLLISION_MANNERS,
+            colors=[MANNER_COLORS[m] for m in COLLISION_MANNERS],
+            alpha=0.8,
+        )
+        ax.plot(grid, means["partner_standing"], "k--", linewidth=1.2, label="the car hit stood")
+        ax.set_title(textwrap.fill(f"{group.label} (n={len(group.runs)})", 60), fontsize=9)
+        ax.set_xlabel(X_LABELS["steps"], fontsize=9)
+        ax.set_ylabel("fraction of episodes", fontsize=9)
+        ax.set_xlim(0, float(grid[-1]) * 1.03 if grid[-1] > 0 else 1.0)
+        ax.set_ylim(0, max(0.1, float(np.nanmax(sum(means[m] for m in COLLISION_MANNERS))) * 1.1))
+        ax.tick_params(labelsize=8)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[len(curves) :]:
+        ax.set_visible(False)
+    handles, labels = axes.flat[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize=9, frameon=False)
+    fig.suptitle("Training episodes ended by a vehicle collision, by manner (last 100 episodes)", fontsize=11)
+    fig.tight_layout(rect=(0, 0.5 / height, 1, 0.96))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)

@@ -22,6 +22,7 @@ from vlmrl.core.geometry import wrap_angle
 from vlmrl.core.graph import LaneGraph
 from vlmrl.scenarios.base import Scenario, Spot
 from vlmrl.scenarios.places import route_distance_to, route_through
+from vlmrl.scenarios.waiting import StandingCar
 
 BEFORE_M = (30.0, 80.0)  # the ego's start, m before its connector
 AFTER_M = (20.0, 100.0)  # its goal, m beyond the connector
@@ -136,32 +137,25 @@ class BlockedJunctionScript:
         along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(plan.waypoints, axis=0), axis=1))])
         self.route_yaw_rad = float(plan.yaw_rad[int(np.argmin(np.abs(along - spot.event_m)))])
         self.car_decel_ms2 = float(env.sim.traffic.idm.max_decel_ms2)
-        self.speed_limit_ms = float(env.sim.traffic.params.speed_limit_ms)
+        drive_on_ms = float(env.sim.traffic.params.speed_limit_ms)
+        self.car = StandingCar(drive_on_ms, REACHED_GAP_M, WAIT_S, RELEASE_BY_S)  # from its stop on
         self.car_id: int | None = None
         self.released_at_s: float | None = None
         self.stopped_at_s: float | None = None
         self.stop_off_crossing_m: float | None = None  # how far its centre stood from the crossing point
         self.stop_gap_m: float | None = None  # the ego's gap to the car's near side when the car stood
         self.stop_speed_kmh: float | None = None  # the ego's speed then
-        self.reached_at_s: float | None = None
-        self.approach_speed_kmh: float | None = None  # the ego's speed when it came within REACHED_GAP_M
-        # The closest gap from the ego's front to the car's near side while the car stood.
-        self.min_gap_m = float("inf")
-        self.drove_on_at_s: float | None = None
 
     def update(self, env: Any) -> None:
         """Release the car on time, brake it onto the ego's path, then watch the gap until it drives on."""
         if self.car_id is None:
             self._release(env)
             return
-        if self.drove_on_at_s is not None:
-            return
         snap = env.snapshot
         where = np.flatnonzero(snap.actor_ids == self.car_id)
-        if not where.size:
+        if not self.car.standing or not where.size:
             return
         k = int(where[0])
-        now = float(snap.time_s)
         if self.stopped_at_s is None:
             speed = float(snap.actor_speed_ms[k])
             to_crossing_m = float(np.linalg.norm(snap.actor_xy[k] - self.crossing_xy))
@@ -169,21 +163,14 @@ class BlockedJunctionScript:
                 env.sim.set_desired_speed(self.car_id, 0.0)
             if speed > STOPPED_MS:
                 return
-            self.stopped_at_s = now
+            self.stopped_at_s = float(snap.time_s)
             self.stop_off_crossing_m = to_crossing_m
         along, _ = env.route_position(snap.actor_xy[k], self.spot.event_m, WATCH_M)
         gap_m = float(along - self._half_depth_m(snap, k) - env.ego_front_m)
         if self.stop_gap_m is None:
             self.stop_gap_m = gap_m
             self.stop_speed_kmh = float(snap.ego_speed_ms) * 3.6
-        self.min_gap_m = min(self.min_gap_m, gap_m)
-        if self.reached_at_s is None and gap_m <= REACHED_GAP_M:
-            self.reached_at_s = now
-            self.approach_speed_kmh = float(snap.ego_speed_ms) * 3.6
-        waited = self.reached_at_s is not None and now - self.reached_at_s >= WAIT_S
-        if waited or now >= RELEASE_BY_S:
-            env.sim.set_desired_speed(self.car_id, self.speed_limit_ms)
-            self.drove_on_at_s = now
+        self.car.update(env, self.car_id, gap_m)
 
     def _release(self, env: Any) -> None:
         """Place the car on its connector once the ego, at its speed now, is LEAD_S behind it at the crossing."""
@@ -216,8 +203,5 @@ class BlockedJunctionScript:
             "stop_off_crossing_m": self.stop_off_crossing_m,
             "stop_gap_m": self.stop_gap_m,
             "stop_speed_kmh": self.stop_speed_kmh,
-            "reached_at_s": self.reached_at_s,
-            "approach_speed_kmh": self.approach_speed_kmh,
-            "min_gap_m": self.min_gap_m if np.isfinite(self.min_gap_m) else None,
-            "drove_on_at_s": self.drove_on_at_s,
+            **self.car.outcome(),
         }

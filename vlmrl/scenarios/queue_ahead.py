@@ -19,6 +19,7 @@ import numpy as np
 from vlmrl.core.graph import LaneGraph
 from vlmrl.scenarios.base import Scenario, Spot
 from vlmrl.scenarios.places import driven_lanes, route_distance_to, route_through
+from vlmrl.scenarios.waiting import StandingCar
 
 BEFORE_M = (20.0, 60.0)  # the ego's start, m before the car's lane
 AFTER_M = (20.0, 100.0)  # its goal, m beyond the car's lane
@@ -72,41 +73,21 @@ class QueueScript:
         self.car_id = env.sim.add_vehicle(
             list(spot.actor_lanes), spot.actor_s, speed_ms=0.0, desired_speed_ms=0.0
         )
-        self.speed_limit_ms = float(env.sim.traffic.params.speed_limit_ms)
-        self.reached_at_s: float | None = None
-        self.approach_speed_kmh: float | None = None  # the ego's speed when it came within REACHED_GAP_M
-        self.min_gap_m = float("inf")  # closest bumper gap while the car stood
-        self.drove_on_at_s: float | None = None
+        drive_on_ms = float(env.sim.traffic.params.speed_limit_ms)
+        self.car = StandingCar(drive_on_ms, REACHED_GAP_M, WAIT_S, RELEASE_BY_S)
 
     def update(self, env: Any) -> None:
-        """Measure the gap while the car stands; release it WAIT_S after the ego came up (or by RELEASE_BY_S)."""
+        """Measure the bumper gap while the car stands; it drives on WAIT_S after the ego came up (or by
+        RELEASE_BY_S)."""
         snap = env.snapshot
-        if self.drove_on_at_s is not None:
-            return
         where = np.flatnonzero(snap.actor_ids == self.car_id)
-        if not where.size:
+        if not self.car.standing or not where.size:
             return
         k = int(where[0])
         along, _ = env.route_position(snap.actor_xy[k], self.spot.event_m, WATCH_M)
-        gap_m = along - float(snap.actor_extent[k, 0]) - env.ego_front_m
-        self.min_gap_m = min(self.min_gap_m, gap_m)
-        now = float(snap.time_s)
-        if self.reached_at_s is None and gap_m <= REACHED_GAP_M:
-            self.reached_at_s = now
-            self.approach_speed_kmh = float(snap.ego_speed_ms) * 3.6
-        waited = self.reached_at_s is not None and now - self.reached_at_s >= WAIT_S
-        if waited or now >= RELEASE_BY_S:
-            env.sim.set_desired_speed(self.car_id, self.speed_limit_ms)
-            self.drove_on_at_s = now
+        self.car.update(env, self.car_id, along - float(snap.actor_extent[k, 0]) - env.ego_front_m)
 
     def outcome(self) -> dict[str, Any]:
         """Released (the car was placed), event (the ego came up behind it while it stood), the ego's speed
         then, the closest bumper gap while it stood (about 0 or below: the ego ran into it), and the times."""
-        return {
-            "released": True,
-            "event": self.reached_at_s is not None,
-            "reached_at_s": self.reached_at_s,
-            "approach_speed_kmh": self.approach_speed_kmh,
-            "min_gap_m": self.min_gap_m if np.isfinite(self.min_gap_m) else None,
-            "drove_on_at_s": self.drove_on_at_s,
-        }
+        return {"released": True, "event": self.car.reached_at_s is not None, **self.car.outcome()}

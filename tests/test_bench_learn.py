@@ -32,6 +32,8 @@ TINY = [
         (["--minutes", "1", "--set", "train.validation_routes=50"], "out of range"),
         (["--minutes", "1", "--test-scenarios", "nope"], "unknown scenario 'nope'"),
         (["--minutes", "1", "--test-scenarios", "cut_in", "--set", "env.world=carla"], "simulator only"),
+        (["--minutes", "1", "--test-scenario-traffic", "regular"], "name the presets too"),
+        (["--minutes", "1", "--test-scenarios", "cut_in", "--test-scenario-traffic", "heavy"], "'heavy'"),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv, expected):
@@ -75,7 +77,15 @@ def test_reference_minutes_scale_a_cpu_budget_by_the_cpu_rate_and_a_wall_budget_
 def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
     sets = [arg for item in TINY for arg in ("--set", item)]
     argv = ["bench", "learn", "--config", "chen_sac", "--minutes", "0.5", "--eval-every-minutes", "0.2"]
-    argv += ["--test-seeds", "0", "--test-scenarios", "queue_ahead"]
+    argv += [
+        "--test-seeds",
+        "0",
+        "--test-scenarios",
+        "queue_ahead",
+        "--test-scenario-traffic",
+        "empty",
+        "regular",
+    ]
     assert main([*argv, "--run-dir", str(tmp_path), "--no-progress", "--json", *sets]) == 0
     result = json.loads(capsys.readouterr().out)
     (run,) = result["runs"]
@@ -91,10 +101,14 @@ def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
     assert document["overall"]["episodes"] == 10
     crashed = {m: n for m, n in document["overall"]["collisions_by_manner"].items() if n["collisions"]}
     assert run["test"]["collisions_by_manner"] == crashed  # the manners of its vehicle collisions, if any
-    # The scenario test: 30 queue_ahead episodes of the same checkpoint, their eval.json beside the routes'.
-    (row,) = run["test_scenarios"]
-    assert row["scenario"] == "queue_ahead" and row["episodes"] == 30 and row["traffic"] == "empty"
+    # The scenario test: 30 queue_ahead episodes of the same checkpoint per density asked for, their
+    # eval.json beside the routes'.
+    rows = run["test_scenarios"]
+    assert [(r["scenario"], r["traffic"], r["episodes"]) for r in rows] == [
+        ("queue_ahead", "empty", 30),
+        ("queue_ahead", "regular", 30),
+    ]
     scenarios = json.loads((tmp_path / "0-chen_sac" / "eval_scenarios" / "eval.json").read_text())
-    assert scenarios["scenarios"]["summary"][0]["SR"] == pytest.approx(row["SR"])
+    assert [r["SR"] for r in scenarios["scenarios"]["summary"]] == pytest.approx([r["SR"] for r in rows])
     assert scenarios["policy"]["checkpoint"]["which"] == "best"
     assert document["policy"]["checkpoint"]["which"] == "best"

@@ -75,6 +75,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "the preset's own traffic, on --map)",
     )
     parser.add_argument(
+        "--test-scenario-traffic",
+        nargs="+",
+        default=[],
+        metavar="DENSITY",
+        help="drive the --test-scenarios presets in these densities (empty, regular, dense) instead of their own",
+    )
+    parser.add_argument(
         "--run-dir", type=Path, help="folder for the run folders (default runs/bench-learn-TIME)"
     )
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -100,6 +107,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         from vlmrl.scenarios import scenario_names
 
         args.test_scenarios = list(scenario_names(args.test_scenarios))
+    if args.test_scenario_traffic and not args.test_scenarios:
+        raise UserError("--test-scenario-traffic sets the density of --test-scenarios: name the presets too")
     root = args.run_dir or Path("runs") / time.strftime("bench-learn-%Y%m%d-%H%M%S")
     check_output_dir(root, "--run-dir", writes=(RESULT_FILE,))
     names = [args.config] if args.vs is None else [args.config, args.vs]
@@ -155,6 +164,7 @@ def _job(args: argparse.Namespace, name: str, root: Path, every: float, index: i
         "run_dir": str(root / f"{index}-{Path(name).stem}"),
         "test_seeds": list(args.test_seeds),
         "test_scenarios": list(args.test_scenarios),
+        "test_scenario_traffic": list(args.test_scenario_traffic),  # empty: each preset's own
         "pin_core": None if args.vs is None else index % max(os.cpu_count() or 1, 1),
         "progress": not args.no_progress,
     }
@@ -172,31 +182,34 @@ def _check(job: dict[str, Any]):
     if job["test_scenarios"]:
         if config.env.world != "sim":
             raise UserError("--test-scenarios runs on the embedded simulator only: drop it for a CARLA run")
-        _scenario_tasks(job["test_scenarios"], config)
+        _scenario_tasks(job, config)
     return config, validator(config)
 
 
-def _scenario_settings(names: list[str], config):
-    """EvalSettings of the scenario test: the run's map, the presets' own densities, SCENARIO_EPISODES
-    seeds, the run's lights and walkers."""
+def _scenario_settings(job: dict[str, Any], config):
+    """EvalSettings of the scenario test: the run's map, the --test-scenario-traffic densities (else the
+    presets' own), SCENARIO_EPISODES seeds, the run's lights and walkers."""
     from vlmrl.eval.protocol import EvalSettings
     from vlmrl.eval.scenarios import preset_maps_and_traffic
 
     return EvalSettings(
         maps=(config.env.map,),
-        traffic=preset_maps_and_traffic(tuple(names))[1],
+        traffic=tuple(job["test_scenario_traffic"])
+        or preset_maps_and_traffic(tuple(job["test_scenarios"]))[1],
         seeds=tuple(range(SCENARIO_EPISODES)),
         traffic_lights=config.env.traffic_lights,
         pedestrians=config.env.pedestrians,
     )
 
 
-def _scenario_tasks(names: list[str], config):
+def _scenario_tasks(job: dict[str, Any], config):
     """(settings, tasks, spots) of the scenario test; UserError for a map that cannot host a preset."""
     from vlmrl.eval.scenarios import plan_scenario_tasks
 
-    settings = _scenario_settings(names, config)
-    return (settings, *plan_scenario_tasks(tuple(names), settings, traffic_given=False))
+    settings = _scenario_settings(job, config)
+    settings.check()  # an unknown or repeated density
+    given = bool(job["test_scenario_traffic"])
+    return (settings, *plan_scenario_tasks(tuple(job["test_scenarios"]), settings, traffic_given=given))
 
 
 def _test_on_scenarios(job: dict[str, Any], config, checkpoint, policy) -> list[dict[str, Any]]:
@@ -205,7 +218,7 @@ def _test_on_scenarios(job: dict[str, Any], config, checkpoint, policy) -> list[
     from vlmrl.eval import protocol
     from vlmrl.eval.scenarios import scenario_document
 
-    settings, tasks, spots = _scenario_tasks(job["test_scenarios"], config)
+    settings, tasks, spots = _scenario_tasks(job, config)
     started = time.perf_counter()
     records = protocol.run_tasks(tasks, policy, jobs=1, progress=job["progress"])
     wall_s = time.perf_counter() - started

@@ -1,9 +1,9 @@
 """Learning curves like the paper's Figs. 6-9: per method a mean line and a ±1 std band over its seeds.
 
 One panel per metric (training AS, RC, TD, CR, CS, DCF, TCF from progress.csv; validation SR from
-validation.csv), against env steps or wall-clock minutes; and per method its training collisions split by
-manner (progress.csv's `collided_by/*`), against env steps. Runs log at their own steps and times, so each run is
-interpolated onto the union of its group's x values, inside its own logged range only (no
+validation.csv), against env steps or wall-clock minutes; and per method its training collisions split
+by manner (progress.csv's `collided_by/*`), against env steps. Runs log at their own steps and times, so
+each run is interpolated onto the union of its group's x values, inside its own logged range only (no
 extrapolation); the mean needs one run at an x, the band two.
 """
 
@@ -54,10 +54,10 @@ Y_LABELS = {
     VALIDATION_SR: "fraction of routes",
 }
 X_LABELS = {"steps": "env steps", "minutes": "wall-clock minutes"}
-MANNER_METRIC = (
-    "collided_by/{}"  # share of the last 100 training episodes ended by a collision of this manner
-)
-PARTNER_STANDING = "collided_by/partner_standing"  # ... with a car that stood
+# progress.csv's share of the last 100 training episodes ended by a vehicle collision of each manner, and
+# of those whose car hit stood.
+MANNER_METRIC = "collided_by/{}"
+PARTNER_STANDING = "collided_by/partner_standing"
 MANNER_COLORS = dict(zip(COLLISION_MANNERS, ("C0", "C1", "C2", "C3", "C4", "0.6"), strict=True))
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from vlmrl.core.geometry import wrap_angle
 from vlmrl.core.graph import LaneGraph
 from vlmrl.scenarios.base import Scenario, Spot
-from vlmrl.scenarios.places import route_distance_to, route_through
+from vlmrl.scenarios.places import crossing_connectors, route_distance_to, route_through
 from vlmrl.scenarios.waiting import StandingCar
 
 BEFORE_M = (30.0, 80.0)  # the ego's start, m before its connector
@@ -72,10 +72,7 @@ class BlockedJunction(Scenario):
 
     def find_spots(self, graph: LaneGraph) -> list[Spot]:
         """Each ego connector with a steeply crossing connector (the first by index) and a route through."""
-        crossing: dict[int, list[int]] = {}
-        for a, b in graph.conflicts.tolist():
-            crossing.setdefault(a, []).append(b)
-            crossing.setdefault(b, []).append(a)
+        crossing = crossing_connectors(graph)
         spots = []
         for ego_lane in sorted(crossing):
             car = self._crossing_car(graph, ego_lane, crossing[ego_lane])
@@ -101,15 +98,11 @@ class BlockedJunction(Scenario):
 
     @staticmethod
     def _crossing_car(graph: LaneGraph, ego_lane: int, candidates: list[int]) -> tuple[int, float] | None:
-        """(connector, m along the ego's where it crosses) of the first candidate that crosses the ego's path
-        at CROSSING_ANGLE_DEG or more, far enough into its connector to be placed before it, and neither
-        leaves from nor leads into the ego's lanes (not a merge or a split); None if there is none."""
+        """(connector, m along the ego's where it crosses) of the first crossing candidate that crosses the
+        ego's path at CROSSING_ANGLE_DEG or more, far enough into its connector to be placed before it;
+        None if there is none."""
         steep = np.radians(CROSSING_ANGLE_DEG)
         for lane in sorted(candidates):
-            if not set(graph.predecessors[lane]).isdisjoint(graph.predecessors[ego_lane]):
-                continue
-            if not set(graph.successors[lane]).isdisjoint(graph.successors[ego_lane]):
-                continue
             cross = crossing_point(graph, lane, ego_lane)
             if (
                 steep <= cross.angle_rad <= np.pi - steep
@@ -133,9 +126,7 @@ class BlockedJunctionScript:
         cross = crossing_point(env.graph, spot.actor_lanes[0], spot.detail[0])
         self.crossing_xy = cross.xy
         self.car_eta_s = (cross.car_s_m - spot.actor_s) / CAR_SPEED_MS
-        plan = env.route
-        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(plan.waypoints, axis=0), axis=1))])
-        self.route_yaw_rad = float(plan.yaw_rad[int(np.argmin(np.abs(along - spot.event_m)))])
+        self.route_yaw_rad = env.route_yaw_rad_at(spot.event_m)
         self.car_decel_ms2 = float(env.sim.traffic.idm.max_decel_ms2)
         drive_on_ms = float(env.sim.traffic.params.speed_limit_ms)
         self.car = StandingCar(drive_on_ms, REACHED_GAP_M, WAIT_S, RELEASE_BY_S)  # from its stop on

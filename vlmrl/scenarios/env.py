@@ -84,12 +84,20 @@ class ScenarioEnv(DrivingEnv):
         """The ego's speed for a script's release timing: its speed now, at least MIN_TIMING_SPEED_MS."""
         return max(float(self.snapshot.ego_speed_ms), MIN_TIMING_SPEED_MS)
 
+    def route_yaw_rad_at(self, along_m: float) -> float:
+        """Heading (rad) of the ego's route at its waypoint nearest to along_m metres along it."""
+        return float(self.route.yaw_rad[int(np.argmin(np.abs(self._route_along_m() - along_m)))])
+
+    def _route_along_m(self) -> np.ndarray:
+        """(K,) m along the ego's route of each of its waypoints."""
+        step = np.linalg.norm(np.diff(self.route.waypoints, axis=0), axis=1)
+        return np.concatenate([[0.0], np.cumsum(step)])
+
     def route_position(self, xy: np.ndarray, near_m: float, reach_m: float) -> tuple[float, float]:
         """(m along the ego's route, lateral distance m) of a point, projected onto the route's waypoints
         within reach_m of near_m metres along it (for where a scripted actor is relative to the ego)."""
         plan = self.route
-        step = np.linalg.norm(np.diff(plan.waypoints, axis=0), axis=1)
-        along = np.concatenate([[0.0], np.cumsum(step)])
+        along = self._route_along_m()
         window = np.flatnonzero(np.abs(along - near_m) <= reach_m)
         if not window.size:
             return float("nan"), float("inf")

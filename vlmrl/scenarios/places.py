@@ -1,5 +1,6 @@
 """Where a scenario can happen on a lane graph: spawn points upstream / downstream of a lane, the route
-through a spot, and where on that route a lane begins (the searches every preset's spot finder shares)."""
+through a spot, where on that route a lane begins, and the connectors whose paths cross (the searches the
+presets' spot finders share)."""
 
 from __future__ import annotations
 
@@ -88,3 +89,16 @@ def route_distance_to(plan: RoutePlan, lane: int) -> float:
         raise ValueError(f"the route does not drive lane {lane}")
     steps = np.linalg.norm(np.diff(plan.waypoints[: on_lane[0] + 1], axis=0), axis=1)
     return float(steps.sum())
+
+
+def crossing_connectors(graph: LaneGraph) -> dict[int, list[int]]:
+    """Per connector, the connectors of its junction whose paths cross it (graph.conflicts, both ways),
+    leaving out merges and splits: those that leave from or lead into one of its own lanes."""
+    crossing: dict[int, list[int]] = {}
+    for a, b in graph.conflicts.tolist():
+        same_start = not set(graph.predecessors[a]).isdisjoint(graph.predecessors[b])
+        same_end = not set(graph.successors[a]).isdisjoint(graph.successors[b])
+        if not (same_start or same_end):
+            crossing.setdefault(a, []).append(b)
+            crossing.setdefault(b, []).append(a)
+    return crossing

@@ -23,7 +23,7 @@ from vlmrl.core.graph import LaneGraph
 from vlmrl.core.world import SignalState
 from vlmrl.maps.codes import RoadOption
 from vlmrl.scenarios.base import Scenario, Spot
-from vlmrl.scenarios.places import route_distance_to, route_through
+from vlmrl.scenarios.places import crossing_connectors, route_distance_to, route_through
 
 BEFORE_M = (60.0, 150.0)  # the ego's start, m before its stop line
 AFTER_M = (30.0, 100.0)  # its goal, m beyond the junction
@@ -47,22 +47,16 @@ class RedLightRunner(Scenario):
         light = np.full(graph.n_lanes, -1, dtype=np.int64)
         light[graph.signal_lanes[:, 1]] = graph.signal_lanes[:, 0]
         straight = graph.lane_option == RoadOption.STRAIGHT
-        crossing: dict[int, list[int]] = {}
-        for a, b in graph.conflicts.tolist():
-            crossing.setdefault(a, []).append(b)
-            crossing.setdefault(b, []).append(a)
+        crossing = crossing_connectors(graph)
         spots = []
         for ego_lane in np.flatnonzero(straight & (light >= 0)).tolist():
             group = graph.signal_group[light[ego_lane]]
-            # Paths that cross the ego's (neither leave from nor lead into its lanes), straight ones first.
+            # Paths that cross the ego's under a light of another group, straight ones first.
             runners = sorted(
                 (
                     c
                     for c in crossing.get(ego_lane, [])
-                    if light[c] >= 0
-                    and graph.signal_group[light[c]] != group
-                    and set(graph.predecessors[c]).isdisjoint(graph.predecessors[ego_lane])
-                    and set(graph.successors[c]).isdisjoint(graph.successors[ego_lane])
+                    if light[c] >= 0 and graph.signal_group[light[c]] != group
                 ),
                 key=lambda c: (not straight[c], c),
             )

@@ -227,34 +227,52 @@ def episodes_step(step: int, n_envs: int, rng: np.random.Generator):
     return obs, next_obs, actions, np.zeros(n_envs, np.float32), ends.astype(np.float32), infos
 
 
+def next_observations_of_every_row(buffer: LabelledReplayBuffer, used: int) -> dict[str, np.ndarray]:
+    """The buffer's next observations of its `used` rows, shaped (used, n_envs, ...)."""
+    pos, env = np.meshgrid(np.arange(used), np.arange(buffer.n_envs), indexing="ij")
+    found = buffer.next_observations_at(pos.ravel(), env.ravel())
+    return {key: value.reshape(used, buffer.n_envs, *value.shape[1:]) for key, value in found.items()}
+
+
 @pytest.mark.parametrize("steps", [23, 130])  # part of a lap, and 2.6 laps of the 50-row ring
-def test_saved_replay_buffer_keeps_only_the_next_observations_it_cannot_rebuild(tmp_path, steps):
+def test_the_buffer_keeps_only_the_next_observations_it_cannot_rebuild_in_memory_and_on_disk(tmp_path, steps):
     n_envs, rng = 2, np.random.default_rng(0)
     buffer = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs)
     labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=4, capacity=16)
     buffer.attach(labeller)
+    size = buffer.buffer_size
+    truth = {
+        key: np.zeros((size, n_envs, *space.shape), space.dtype) for key, space in OBS_SPACE.spaces.items()
+    }
     for step in range(steps):
-        buffer.add(*episodes_step(step, n_envs, rng))
+        obs, next_obs, *rest = episodes_step(step, n_envs, rng)
+        buffer.add(obs, next_obs, *rest)
+        for key in truth:
+            truth[key][step % size] = next_obs[key]
     labeller.flush()
-    buffer.save_to(tmp_path / "rb")
-    used = buffer.buffer_size if buffer.full else buffer.pos
+    used = size if buffer.full else buffer.pos
     ends = int(buffer.dones[:used].sum())
+    assert ends <= len(buffer.breaks) <= ends + n_envs  # the episode ends, and the newest row of each env
+    assert buffer.next_observations == {}
+    for key, value in next_observations_of_every_row(buffer, used).items():
+        np.testing.assert_array_equal(value, truth[key][:used])
+
+    buffer.save_to(tmp_path / "rb")
     saved = np.load(tmp_path / "rb" / "next_obs_bev_values.npy")
-    assert ends <= len(saved) <= ends + n_envs  # the episode ends, and the newest row of each env
+    assert len(saved) == len(buffer.breaks)
     restored = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs)
     restored.load_from(tmp_path / "rb")
     for key in OBS_SPACE.spaces:
         np.testing.assert_array_equal(restored.observations[key][:used], buffer.observations[key][:used])
-        np.testing.assert_array_equal(
-            restored.next_observations[key][:used], buffer.next_observations[key][:used]
-        )
+    for key, value in next_observations_of_every_row(restored, used).items():
+        np.testing.assert_array_equal(value, truth[key][:used])
     for name in ("actions", "rewards", "dones"):
         np.testing.assert_array_equal(getattr(restored, name), getattr(buffer, name))
 
     legacy = tmp_path / "legacy"  # a folder written before next observations were thinned
     legacy.mkdir()
     arrays = {f"obs_{k}": v for k, v in buffer.observations.items()}
-    arrays |= {f"next_obs_{k}": v for k, v in buffer.next_observations.items()}
+    arrays |= {f"next_obs_{k}": v for k, v in truth.items()}
     arrays |= {name: getattr(buffer, name) for name in ("actions", "rewards", "dones", "timeouts")}
     for name, array in arrays.items():
         np.save(legacy / f"{name}.npy", array[:used])
@@ -265,8 +283,13 @@ def test_saved_replay_buffer_keeps_only_the_next_observations_it_cannot_rebuild(
     (legacy / "buffer.json").write_text(json.dumps(meta))
     old = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs)
     old.load_from(legacy)
-    for key in OBS_SPACE.spaces:
-        np.testing.assert_array_equal(old.next_observations[key][:used], buffer.next_observations[key][:used])
+    for key, value in next_observations_of_every_row(old, used).items():
+        np.testing.assert_array_equal(value, truth[key][:used])
+    old.attach(resumed := RewardLabeller(create_reward_method("reward_fn5"), batch_size=4, capacity=16))
+    obs, next_obs, *rest = episodes_step(steps, n_envs, rng)  # the resumed run goes on
+    old.add(obs, next_obs, *rest)
+    assert len(old.breaks) <= ends + 2 * n_envs
+    resumed.close()
     labeller.close()
 
 
@@ -319,14 +342,13 @@ def test_frames_leave_the_infos_once_submitted(tiny_encoder):
     labeller.close()
 
 
-def test_a_100k_replay_buffer_of_the_default_observation_fits_in_6_gb():
+def test_a_100k_replay_buffer_of_the_default_observation_fits_in_3_gb():
     from vlmrl.render.bev import BEV_CHANNELS, BEV_SPEC
 
     space = observation_space((len(BEV_CHANNELS), BEV_SPEC.size_px, BEV_SPEC.size_px), 15)
     buffer = LabelledReplayBuffer(100_000, space, ACT_SPACE, device="cpu")  # zero pages: nothing resident yet
-    arrays = [*buffer._row_arrays().values(), *buffer.next_observations.values()]
-    total = sum(array.nbytes for array in arrays)
-    assert total <= 6e9, f"{total / 1e9:.2f} GB"
+    total = sum(array.nbytes for array in buffer._row_arrays().values())  # next observations: breaks only
+    assert total <= 3e9, f"{total / 1e9:.2f} GB"
 
 
 def test_replay_buffer_n_step_returns_stop_at_episode_ends_and_unlabelled_rows():

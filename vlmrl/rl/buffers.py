@@ -22,7 +22,7 @@ from vlmrl.rl.labeller import RewardLabeller
 
 STATE_INFO_KEY = "state"  # the env's DrivingState after the step
 FRAME_INFO_KEY = "vlm_frame"  # the RGB frame after the step, added by `LabellingInputs` for VLM methods
-BREAK_SCAN_ROWS = 1024  # rows compared at a time when saving (a BEV chunk of about 25 MB)
+BREAK_SCAN_ROWS = 1024  # rows compared at a time when loading whole next observations (25 MB of BEV)
 
 
 def pop_labelling_inputs(infos: list[dict[str, Any]]) -> tuple[DrivingState, np.ndarray | None]:
@@ -40,6 +40,10 @@ class LabelledReplayBuffer(DictReplayBuffer):
     Rows are numbered in storage order (`rows_added`); row g lives at position g % buffer_size and the
     labeller returns rewards in that order, so the labelled rows still in the ring are the contiguous
     range [max(0, rows_added - buffer_size), rows_labelled).
+
+    Next observations are not stored row by row, which halves the buffer's memory: a row's next
+    observation is the observation stored one row later, except at an episode's end (SB3's VecEnv hands
+    the terminal observation) and for the newest row. Only those are kept, as `breaks`.
     """
 
     def __init__(self, *args: Any, n_steps: int = 1, gamma: float = 0.99, **kwargs: Any) -> None:
@@ -51,6 +55,10 @@ class LabelledReplayBuffer(DictReplayBuffer):
         self.rows_added = 0
         self.transitions_labelled = 0
         self.labeller: RewardLabeller | None = None
+        self.next_observations = {}  # SB3's row-by-row copies, dropped: `next_observations_at` gives them
+        # (position, env) -> the next observation, per key, where the next row's observation is not it
+        self.breaks: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+        self._has_break = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
     @property
     def rows_labelled(self) -> int:
@@ -76,14 +84,49 @@ class LabelledReplayBuffer(DictReplayBuffer):
         done: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
-        """Store one vector step (reward pending) and submit it to the labeller."""
+        """Store one vector step (reward pending) and submit it to the labeller (Box observations)."""
         if self.labeller is None:
             raise RuntimeError("LabelledReplayBuffer.add before attach(labeller)")
-        row = self.rows_added
-        super().add(obs, next_obs, action, np.zeros_like(reward), done, infos)  # placeholder, never sampled
+        row, pos = self.rows_added, self.pos
+        if row:
+            self._settle_breaks((pos - 1) % self.buffer_size, obs)
+        for key, array in self.observations.items():
+            array[pos] = np.array(obs[key])
+        self.actions[pos] = np.array(action).reshape((self.n_envs, self.action_dim))
+        self.rewards[pos] = 0.0  # a placeholder, never sampled
+        self.dones[pos] = np.array(done)
+        if self.handle_timeout_termination:
+            self.timeouts[pos] = np.array([info.get("TimeLimit.truncated", False) for info in infos])
+        for env in range(self.n_envs):  # kept until the next row shows whether it is needed
+            self._set_break(pos, env, {key: np.array(value[env]) for key, value in next_obs.items()})
+        self.pos = (pos + 1) % self.buffer_size
+        self.full = self.full or self.pos == 0
         self.rows_added += 1
         state, frames = pop_labelling_inputs(infos)
         self.labeller.submit(row * self.n_envs + np.arange(self.n_envs), state, frames)
+
+    def _settle_breaks(self, pos: int, successor: dict[str, np.ndarray]) -> None:
+        """Drop the breaks of the row at `pos` that the observations now stored after it reproduce."""
+        for env in range(self.n_envs):
+            stored = self.breaks[(pos, env)]
+            if all(np.array_equal(stored[key], successor[key][env]) for key in stored):
+                self._set_break(pos, env, None)
+
+    def _set_break(self, pos: int, env: int, next_obs: dict[str, np.ndarray] | None) -> None:
+        if next_obs is None:
+            self.breaks.pop((pos, env), None)
+        else:
+            self.breaks[(pos, env)] = next_obs
+        self._has_break[pos, env] = next_obs is not None
+
+    def next_observations_at(self, positions: np.ndarray, envs: np.ndarray) -> dict[str, np.ndarray]:
+        """The next observations of the rows at `positions` (buffer positions) for envs `envs`."""
+        successors = (positions + 1) % self.buffer_size
+        next_obs = {key: array[successors, envs] for key, array in self.observations.items()}
+        for i in np.flatnonzero(self._has_break[positions, envs]):
+            for key, value in self.breaks[(int(positions[i]), int(envs[i]))].items():
+                next_obs[key][i] = value
+        return next_obs
 
     def _write_rewards(self, keys: np.ndarray, rewards: np.ndarray, scores: np.ndarray | None) -> None:
         rows, envs = np.divmod(keys, self.n_envs)
@@ -94,7 +137,7 @@ class LabelledReplayBuffer(DictReplayBuffer):
         """[first, end) global row numbers that are both in the ring and labelled."""
         return max(0, self.rows_added - self.buffer_size), self.rows_labelled
 
-    def sample(self, batch_size: int, env: Any = None):  # type: ignore[override]
+    def sample(self, batch_size: int, env: Any = None):
         """A batch drawn only from rows that are in the ring and labelled."""
         first, end = self.labelled_rows()
         if end <= first:
@@ -106,6 +149,20 @@ class LabelledReplayBuffer(DictReplayBuffer):
         if self.n_steps == 1:
             return self._get_samples(rows % self.buffer_size, env=env)
         return self._n_step_samples(rows, end, env)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> DictReplayBufferSamples:  # type: ignore[override]
+        """SB3's one-step samples, next observations from `next_observations_at`."""
+        envs = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+        obs = self._normalize_obs({k: v[batch_inds, envs] for k, v in self.observations.items()}, env)
+        next_obs = self._normalize_obs(self.next_observations_at(batch_inds, envs), env)
+        done = self.dones[batch_inds, envs] * (1 - self.timeouts[batch_inds, envs])
+        return DictReplayBufferSamples(
+            observations={k: self.to_torch(v) for k, v in obs.items()},
+            actions=self.to_torch(self.actions[batch_inds, envs]),
+            next_observations={k: self.to_torch(v) for k, v in next_obs.items()},
+            dones=self.to_torch(done.reshape(-1, 1)),
+            rewards=self.to_torch(self._normalize_reward(self.rewards[batch_inds, envs].reshape(-1, 1), env)),
+        )
 
     def _n_step_samples(self, rows: np.ndarray, end: int, env: Any) -> DictReplayBufferSamples:
         """Transitions from `rows` (global numbers) with n-step returns, as SB3's NStepReplayBuffer does.
@@ -127,7 +184,7 @@ class LabelledReplayBuffer(DictReplayBuffer):
         first_pos, last_pos = seq_pos[:, 0], seq_pos[np.arange(len(rows)), last]
         done = self.dones[last_pos, envs] * (1 - self.timeouts[last_pos, envs])
         obs = self._normalize_obs({k: v[first_pos, envs] for k, v in self.observations.items()}, env)
-        next_obs = self._normalize_obs({k: v[last_pos, envs] for k, v in self.next_observations.items()}, env)
+        next_obs = self._normalize_obs(self.next_observations_at(last_pos, envs), env)
         return DictReplayBufferSamples(
             observations={k: self.to_torch(v) for k, v in obs.items()},
             actions=self.to_torch(self.actions[first_pos, envs]),
@@ -138,22 +195,22 @@ class LabelledReplayBuffer(DictReplayBuffer):
         )
 
     def save_to(self, directory: Path) -> None:
-        """Write the used rows (one .npy per array) and buffer.json (counters, files, rows in each);
-        every stored row must be labelled.
-
-        A next observation is almost always the observation stored one row later, so only the others
-        (episode ends, the newest row) are written, as `next_obs_KEY_where` (row, env) and
-        `next_obs_KEY_values`: that halves the folder, and `load_from` rebuilds the rest exactly.
-        """
+        """Write the used rows (one .npy per array), the breaks as `next_obs_KEY_where` (position, env) and
+        `next_obs_KEY_values`, and buffer.json (counters, files, rows in each); every stored row must be
+        labelled."""
         if self.rows_labelled != self.rows_added:
             raise RuntimeError("flush the labeller before saving the replay buffer")
         directory.mkdir(parents=True, exist_ok=True)
         used = self.buffer_size if self.full else self.pos
         files = {name: array[:used] for name, array in self._row_arrays().items()}
-        for key, next_obs in self.next_observations.items():
-            where = self._next_obs_breaks(key, used)
+        where = np.array(sorted(self.breaks), dtype=np.int64).reshape(-1, 2)
+        for key, array in self.observations.items():
             files[f"next_obs_{key}_where"] = where
-            files[f"next_obs_{key}_values"] = next_obs[where[:, 0], where[:, 1]]
+            files[f"next_obs_{key}_values"] = (
+                np.stack([self.breaks[(pos, env)][key] for pos, env in where.tolist()])
+                if len(where)
+                else np.zeros((0, *array.shape[2:]), array.dtype)
+            )
         for name, array in files.items():
             np.save(directory / f"{name}.npy", array)
         meta = {
@@ -168,9 +225,9 @@ class LabelledReplayBuffer(DictReplayBuffer):
         (directory / "buffer.json").write_text(json.dumps(meta))
 
     def load_from(self, directory: Path) -> None:
-        """Restore what `save_to` wrote into this buffer (also a folder from before next observations were
-        thinned, with whole `next_obs_KEY` arrays); UserError naming the file that is missing, unreadable
-        or shaped for another buffer (the run cannot be resumed from it)."""
+        """Restore what `save_to` wrote into this buffer (also a folder with whole `next_obs_KEY` arrays,
+        from before next observations were thinned); UserError naming the file that is missing,
+        unreadable or shaped for another buffer (the run cannot be resumed from it)."""
         try:
             meta = json.loads((directory / "buffer.json").read_text())
             pos, full, rows_added, n_envs = (
@@ -186,22 +243,42 @@ class LabelledReplayBuffer(DictReplayBuffer):
             raise UserError(
                 f"replay buffer {directory} was saved with {n_envs} envs, this run has {self.n_envs}"
             )
-        whole = self._row_arrays()
-        whole |= {f"next_obs_{k}": v for k, v in self.next_observations.items() if f"next_obs_{k}" in names}
-        loaded = {}
-        for name, array in whole.items():
-            saved = _load_array(directory / f"{name}.npy")
-            if saved.shape[1:] != array.shape[1:] or len(saved) > len(array):
-                raise UserError(
-                    f"replay buffer {directory / name}.npy: saved shape {saved.shape} does not fit {array.shape}"
-                )
+        used = 0
+        for name, array in self._row_arrays().items():
+            saved = _checked(directory / f"{name}.npy", array.shape[1:], len(array))
             array[: len(saved)] = saved
-            loaded[name] = len(saved)
-        for key in self.next_observations:
-            if f"next_obs_{key}" not in names:
-                self._rebuild_next_obs(directory, key, loaded[f"obs_{key}"])
+            used = len(saved)
         self.pos, self.full, self.rows_added = pos, full, rows_added
         self.transitions_labelled = self.rows_added * self.n_envs
+        self.breaks.clear()
+        self._has_break[:] = False
+        if used:
+            self._load_breaks(directory, names, used)
+
+    def _load_breaks(self, directory: Path, names: set[str], used: int) -> None:
+        """The breaks of a saved buffer: the saved next observations that the observation one row later
+        (cyclically over the `used` rows, as saved) does not reproduce, and always the newest row's."""
+        newest = (self.pos - 1) % self.buffer_size
+        for key, array in self.observations.items():
+            if f"next_obs_{key}" in names:  # whole arrays, from before thinning
+                where, values = _breaks_of(
+                    _checked(directory / f"next_obs_{key}.npy", array.shape[1:], used), array[:used]
+                )
+            else:
+                where = _checked(directory / f"next_obs_{key}_where.npy", (2,), None)
+                values = _checked(directory / f"next_obs_{key}_values.npy", array.shape[2:], None)
+                fits = len(where) == len(values) and np.all((where >= 0) & (where < (used, self.n_envs)))
+                if not fits:
+                    raise UserError(f"replay buffer {directory}/next_obs_{key}_*.npy do not fit this buffer")
+            for (pos, env), value in zip(where.tolist(), values, strict=True):
+                self.breaks.setdefault((pos, env), {})[key] = np.array(value)
+        for env in range(self.n_envs):
+            self.breaks.setdefault((newest, env), {})
+        for (pos, env), stored in self.breaks.items():
+            for key, array in self.observations.items():
+                if key not in stored:
+                    stored[key] = np.array(array[(pos + 1) % used, env])
+            self._has_break[pos, env] = True
 
     def _row_arrays(self) -> dict[str, np.ndarray]:
         """The arrays saved whole, one row per buffer row: observations, actions, rewards, episode ends."""
@@ -213,32 +290,27 @@ class LabelledReplayBuffer(DictReplayBuffer):
             "timeouts": self.timeouts,
         }
 
-    def _rebuild_next_obs(self, directory: Path, key: str, used: int) -> None:
-        """next_observations[key] from the observations one row later, then the saved breaks on top."""
-        where = _load_array(directory / f"next_obs_{key}_where.npy")
-        values = _load_array(directory / f"next_obs_{key}_values.npy")
-        obs, next_obs = self.observations[key], self.next_observations[key]
-        if used:
-            next_obs[: used - 1] = obs[1:used]
-            next_obs[used - 1] = obs[0]
-        try:
-            next_obs[where[:, 0], where[:, 1]] = values
-        except (IndexError, ValueError) as exc:
-            raise UserError(
-                f"replay buffer {directory}/next_obs_{key}_*.npy do not fit this buffer: {exc}"
-            ) from None
 
-    def _next_obs_breaks(self, key: str, used: int) -> np.ndarray:
-        """(row, env) pairs, int64 (n, 2), whose next observation differs from the observation of row
-        (row + 1) % used: what `load_from` cannot rebuild from the observations."""
-        obs, next_obs = self.observations[key], self.next_observations[key]
-        breaks = [np.zeros((0, 2), np.int64)]
-        for start in range(0, used, BREAK_SCAN_ROWS):
-            stop = min(start + BREAK_SCAN_ROWS, used)
-            successors = obs[np.arange(start + 1, stop + 1) % used]
-            differs = (next_obs[start:stop] != successors).reshape(stop - start, self.n_envs, -1).any(axis=2)
-            breaks.append(np.argwhere(differs).astype(np.int64) + [start, 0])
-        return np.concatenate(breaks)
+def _breaks_of(next_obs: np.ndarray, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(where (n, 2) int64 of (row, env), their next observations): the rows of whole `next_obs` that
+    the observation one row later (cyclically) does not reproduce, compared BREAK_SCAN_ROWS at a time."""
+    used, n_envs = obs.shape[:2]
+    where = [np.zeros((0, 2), np.int64)]
+    for start in range(0, used, BREAK_SCAN_ROWS):
+        stop = min(start + BREAK_SCAN_ROWS, used)
+        successors = obs[np.arange(start + 1, stop + 1) % used]
+        differs = (next_obs[start:stop] != successors).reshape(stop - start, n_envs, -1).any(axis=2)
+        where.append(np.argwhere(differs).astype(np.int64) + [start, 0])
+    rows = np.concatenate(where)
+    return rows, next_obs[rows[:, 0], rows[:, 1]]
+
+
+def _checked(path: Path, row_shape: tuple[int, ...], max_rows: int | None) -> np.ndarray:
+    """A saved array whose rows have `row_shape` and that has at most `max_rows` rows; UserError if not."""
+    saved = _load_array(path)
+    if saved.shape[1:] != tuple(row_shape) or (max_rows is not None and len(saved) > max_rows):
+        raise UserError(f"replay buffer {path}: saved shape {saved.shape} does not fit rows of {row_shape}")
+    return saved
 
 
 def _load_array(path: Path) -> np.ndarray:

@@ -65,7 +65,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--maps",
         nargs="+",
         metavar="MAP",
-        help="towns or .xodr files (default: the run's map, or grid_small)",
+        help="towns or .xodr files (default: the run's map, or grid_small; with --scenarios each preset's own)",
     )
     parser.add_argument(
         "--traffic",

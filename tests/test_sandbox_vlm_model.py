@@ -332,6 +332,31 @@ def test_the_shipped_pedestrian_model_tells_a_hit_walker_from_one_crossing_ahead
     assert normalised["collision"] < 0.25 and normalised["passing"] > 0.75, normalised
 
 
+def test_the_queues_model_asks_for_less_speed_behind_a_standing_car_than_behind_a_moving_one():
+    """vlmrl-sandbox-queues on its held-out town, the vlm_rl window: standing close behind a standing car
+    scores clearly below following a moving one, which, like passing traffic, keeps about full speed.
+    (The followers model: 0.93 queued, 0.91 following.)"""
+    from vlmrl.config import load_config
+    from vlmrl.maps import load_map
+    from vlmrl.rewards import reward_method_from_config
+    from vlmrl.sandbox.scenes import SceneSampler
+    from vlmrl.vlm import load_encoder
+
+    encoder = load_encoder("vlmrl-sandbox-queues", device="cpu")
+    method = reward_method_from_config(load_config("vlm_rl"))
+    prompts = method.embed_prompts(encoder)
+    sampler, rng = SceneSampler(load_map("grid_large")), np.random.default_rng(7)
+    normalised = {}
+    for situation in (Situation.QUEUED, Situation.FOLLOWING, Situation.PASSING):
+        frames = np.stack([sampler.render(sampler.sample(situation, Place.ROAD, rng)) for _ in range(24)])
+        normalised[situation.name] = method.normalised(
+            method.score(encoder.encode_images(frames), prompts)
+        ).mean()
+    assert normalised["QUEUED"] < 0.75 < 0.85 < min(normalised["FOLLOWING"], normalised["PASSING"]), (
+        normalised
+    )
+
+
 def test_caption_centre_scores_orders_the_situations_as_the_paper_pair_means_them():
     """The captions' own ordering of the paper pair, through the shipped model's text projection: a clear
     road above distant traffic above an imminent rear-end above a rear-end crash."""

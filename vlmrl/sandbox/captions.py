@@ -58,7 +58,6 @@ NO_CRASH = (
     Situation.CLEAR,
     Situation.TRAFFIC,
     Situation.FOLLOWING,
-    Situation.QUEUED,
     Situation.OFF_ROAD,
     Situation.PASSING,
     *PEDESTRIAN_SAFE,
@@ -125,7 +124,7 @@ GROUPS: tuple[CaptionGroup, ...] = (
         ),
     ),
     CaptionGroup(
-        (Situation.FOLLOWING, Situation.QUEUED, Situation.PASSING),
+        (Situation.FOLLOWING, Situation.PASSING),
         (
             "{A car|Another car|A vehicle} is close by but {not on a collision course|will not hit us|poses no danger}",
             "{Close|Nearby|Dense} traffic {moves|flows} safely{| around the ego car}",
@@ -180,7 +179,7 @@ GROUPS: tuple[CaptionGroup, ...] = (
         ),
     ),
     CaptionGroup(
-        DANGER,
+        (*DANGER, Situation.QUEUED),
         (
             "{A dangerous|An unsafe|A hazardous} {situation|moment|scene} {with|between} two {cars|vehicles}",
             "{Danger|Trouble}: {the ego car|our car|the red car} {meets|is against} another {car|vehicle}",

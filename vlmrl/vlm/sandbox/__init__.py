@@ -1,9 +1,10 @@
 """The offline sandbox VLM: frozen pretrained MiniLM text tower + small ViT trained on this simulator's frames.
 
 Shipped weights (vlmrl/vlm/weights/, docs/offline_vlm.md): `vlmrl-sandbox-followers`, the sandbox configs'
-model, which also saw walkers and cars queued behind a waiting ego; `vlmrl-sandbox`, the first model (the
-results measured before it, and the determinism trace); `vlmrl-sandbox-pedestrians`, the walker recipe
-without followers. A folder written by `vlmrl vlm train-sandbox` works as a model name too. Importing this
+model, which also saw walkers and cars queued behind a waiting ego; `vlmrl-sandbox-queues`, today's
+recipe, which also reads standing close behind a standing car as near-danger (a candidate default);
+`vlmrl-sandbox`, the first model (the results measured before it, and the determinism trace);
+`vlmrl-sandbox-pedestrians`, the walker recipe without followers. A folder written by `vlmrl vlm train-sandbox` works as a model name too. Importing this
 package stays light (no torch).
 """
 
@@ -24,6 +25,7 @@ SHIPPED_MODELS = {  # name: folder
     SANDBOX_NAME: "sandbox",
     "vlmrl-sandbox-pedestrians": "sandbox_pedestrians",
     "vlmrl-sandbox-followers": "sandbox_followers",
+    "vlmrl-sandbox-queues": "sandbox_queues",
 }
 
 

@@ -58,7 +58,6 @@ class LabelledReplayBuffer(DictReplayBuffer):
         self.next_observations = {}  # SB3's row-by-row copies, dropped: `next_observations_at` gives them
         # (position, env) -> the next observation, per key, where the next row's observation is not it
         self.breaks: dict[tuple[int, int], dict[str, np.ndarray]] = {}
-        self._has_break = np.zeros((self.buffer_size, self.n_envs), dtype=bool)
 
     @property
     def rows_labelled(self) -> int:
@@ -98,7 +97,7 @@ class LabelledReplayBuffer(DictReplayBuffer):
         if self.handle_timeout_termination:
             self.timeouts[pos] = np.array([info.get("TimeLimit.truncated", False) for info in infos])
         for env in range(self.n_envs):  # kept until the next row shows whether it is needed
-            self._set_break(pos, env, {key: np.array(value[env]) for key, value in next_obs.items()})
+            self.breaks[(pos, env)] = {key: np.array(value[env]) for key, value in next_obs.items()}
         self.pos = (pos + 1) % self.buffer_size
         self.full = self.full or self.pos == 0
         self.rows_added += 1
@@ -110,21 +109,14 @@ class LabelledReplayBuffer(DictReplayBuffer):
         for env in range(self.n_envs):
             stored = self.breaks[(pos, env)]
             if all(np.array_equal(stored[key], successor[key][env]) for key in stored):
-                self._set_break(pos, env, None)
-
-    def _set_break(self, pos: int, env: int, next_obs: dict[str, np.ndarray] | None) -> None:
-        if next_obs is None:
-            self.breaks.pop((pos, env), None)
-        else:
-            self.breaks[(pos, env)] = next_obs
-        self._has_break[pos, env] = next_obs is not None
+                del self.breaks[(pos, env)]
 
     def next_observations_at(self, positions: np.ndarray, envs: np.ndarray) -> dict[str, np.ndarray]:
         """The next observations of the rows at `positions` (buffer positions) for envs `envs`."""
         successors = (positions + 1) % self.buffer_size
         next_obs = {key: array[successors, envs] for key, array in self.observations.items()}
-        for i in np.flatnonzero(self._has_break[positions, envs]):
-            for key, value in self.breaks[(int(positions[i]), int(envs[i]))].items():
+        for i, row in enumerate(zip(positions.tolist(), envs.tolist(), strict=True)):
+            for key, value in self.breaks.get(row, {}).items():
                 next_obs[key][i] = value
         return next_obs
 
@@ -251,7 +243,6 @@ class LabelledReplayBuffer(DictReplayBuffer):
         self.pos, self.full, self.rows_added = pos, full, rows_added
         self.transitions_labelled = self.rows_added * self.n_envs
         self.breaks.clear()
-        self._has_break[:] = False
         if used:
             self._load_breaks(directory, names, used)
 
@@ -278,7 +269,6 @@ class LabelledReplayBuffer(DictReplayBuffer):
             for key, array in self.observations.items():
                 if key not in stored:
                     stored[key] = np.array(array[(pos + 1) % used, env])
-            self._has_break[pos, env] = True
 
     def _row_arrays(self) -> dict[str, np.ndarray]:
         """The arrays saved whole, one row per buffer row: observations, actions, rewards, episode ends."""

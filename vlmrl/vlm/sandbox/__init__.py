@@ -4,8 +4,8 @@ Shipped weights (vlmrl/vlm/weights/, docs/offline_vlm.md): `vlmrl-sandbox-follow
 model, which also saw walkers and cars queued behind a waiting ego; `vlmrl-sandbox-queues`, today's
 recipe, which also reads standing close behind a standing car as near-danger (a candidate default);
 `vlmrl-sandbox`, the first model (the results measured before it, and the determinism trace);
-`vlmrl-sandbox-pedestrians`, the walker recipe without followers. A folder written by `vlmrl vlm train-sandbox` works as a model name too. Importing this
-package stays light (no torch).
+`vlmrl-sandbox-pedestrians`, the walker recipe without followers. A folder written by `vlmrl vlm
+train-sandbox` works as a model name too. Importing this package stays light (no torch).
 """
 
 from __future__ import annotations

@@ -352,9 +352,8 @@ def test_the_queues_model_asks_for_less_speed_behind_a_standing_car_than_behind_
         normalised[situation.name] = method.normalised(
             method.score(encoder.encode_images(frames), prompts)
         ).mean()
-    assert normalised["QUEUED"] < 0.75 < 0.85 < min(normalised["FOLLOWING"], normalised["PASSING"]), (
-        normalised
-    )
+    assert normalised["QUEUED"] < 0.75, normalised
+    assert min(normalised["FOLLOWING"], normalised["PASSING"]) > 0.85, normalised
 
 
 def test_caption_centre_scores_orders_the_situations_as_the_paper_pair_means_them():

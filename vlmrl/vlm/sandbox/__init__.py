@@ -1,11 +1,12 @@
 """The offline sandbox VLM: frozen pretrained MiniLM text tower + small ViT trained on this simulator's frames.
 
 Shipped weights (vlmrl/vlm/weights/, docs/offline_vlm.md): `vlmrl-sandbox-followers`, the sandbox configs'
-model, which also saw walkers and cars queued behind a waiting ego; `vlmrl-sandbox-queues`, today's
-recipe, which also reads standing close behind a standing car as near-danger (a candidate default);
-`vlmrl-sandbox`, the first model (the results measured before it, and the determinism trace);
-`vlmrl-sandbox-pedestrians`, the walker recipe without followers. A folder written by `vlmrl vlm
-train-sandbox` works as a model name too. Importing this package stays light (no torch).
+model, which also saw walkers and cars queued behind a waiting ego; `vlmrl-sandbox-queues`, the current
+`train-sandbox` recipe, which also reads standing close behind a standing car as near-danger (shipped
+beside the default, not yet shown to train as fast on grid_small); `vlmrl-sandbox`, the first model (the
+results measured before it, and the determinism trace); `vlmrl-sandbox-pedestrians`, the walker recipe
+without followers. A folder written by `vlmrl vlm train-sandbox` works as a model name too. Importing this
+package stays light (no torch).
 """
 
 from __future__ import annotations

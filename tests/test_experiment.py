@@ -19,10 +19,12 @@ import time
 from pathlib import Path
 
 import pytest
+import yaml
 from conftest import shared_map_path
 
 from vlmrl.cli import main
 from vlmrl.experiment import SUITES, build_plan, make_budget, public_suites, run_suite
+from vlmrl.rl.training import UNTIL_BUDGET_STEPS
 
 SMOKE = ["_smoke", "--seeds", "2"]
 
@@ -210,7 +212,11 @@ def test_wall_clock_budget_is_the_trainers_and_counts_across_resumes(tmp_path, c
     run = "chen_sac-s120"
     assert attempts(out, run) == ["train:budget", "eval:finished"]
     record = json.loads((out / "logs" / f"{run}.json").read_text())
-    assert "train.budget_minutes=0.2" in record["attempts"][0]["argv"]
+    train_argv = record["attempts"][0]["argv"]
+    assert train_argv[train_argv.index("--minutes") + 1] == "0.2"
+    saved = yaml.safe_load((out / run / "config.yaml").read_text())["train"]
+    assert saved["budget_minutes"] == 0.2
+    assert saved["total_steps"] == UNTIL_BUDGET_STEPS  # the budget ends it: the learning rate does not decay
     assert "vlmrl train: stopped at its time budget" in (out / "logs" / f"{run}.train.log").read_text()
     trainer = out / run / "last" / "trainer.json"
     clock = json.loads(trainer.read_text())["clock"]

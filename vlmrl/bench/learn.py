@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 SR_THRESHOLDS = (0.5, 0.8, 0.9)
-MAX_STEPS = 100_000_000  # the budget ends the run, not the step count
 # The SAC micro-benchmark on the development machine (2 cores, quiet, `vlmrl bench sim` on Town02 at
 # 1,294 env steps/s; three runs gave 8.81, 8.61 and 8.80 updates/s). The update is the bottleneck of
 # CPU training, so `reference_minutes` scales the budget by this machine's update rate against it.
@@ -175,9 +174,9 @@ def _check(job: dict[str, Any]):
     that cannot host a --test-scenarios preset, scenarios for a CARLA run."""
     from vlmrl.core.errors import UserError
     from vlmrl.eval.validation import validator
-    from vlmrl.rl.training import check_run_dir, resolve_config
+    from vlmrl.rl.training import UNTIL_BUDGET_STEPS, check_run_dir, resolve_config
 
-    config = resolve_config(job["config"], job["sets"], None, MAX_STEPS, job["seed"], None)
+    config = resolve_config(job["config"], job["sets"], None, UNTIL_BUDGET_STEPS, job["seed"], None)
     check_run_dir(Path(job["run_dir"]), resume=False)
     if job["test_scenarios"]:
         if config.env.world != "sim":

@@ -31,13 +31,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--minutes",
         type=float,
         metavar="M",
-        help="wall-clock training budget in minutes (train.budget_minutes)",
+        help="wall-clock training budget in minutes (train.budget_minutes); without --steps the budget alone "
+        "ends the run and the learning rate keeps its start value",
     )
     parser.add_argument(
         "--cpu-minutes",
         type=float,
         metavar="M",
-        help="process CPU-time training budget in minutes (train.budget_cpu_minutes)",
+        help="process CPU-time training budget in minutes (train.budget_cpu_minutes); as --minutes",
     )
     parser.add_argument("--seed", type=int, help="random seed")
     parser.add_argument("--n-envs", type=int, help="parallel environments (subprocesses when > 1)")
@@ -70,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
     budgets = budget_overrides(args)
     from vlmrl.rl.checkpoints import check_resume, last_model
     from vlmrl.rl.profiles import refit_to_this_machine
-    from vlmrl.rl.training import Trainer, check_run_dir, default_run_dir, resolve_config
+    from vlmrl.rl.training import UNTIL_BUDGET_STEPS, Trainer, check_run_dir, default_run_dir, resolve_config
 
     resume = None
     if args.resume:
@@ -103,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
             args.config or DEFAULT_CONFIG,
             [*(args.sets or []), *budgets],
             args.profile,
-            args.steps,
+            UNTIL_BUDGET_STEPS if budgets and args.steps is None else args.steps,
             args.seed,
             args.n_envs,
         )

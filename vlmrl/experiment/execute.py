@@ -2,7 +2,7 @@
 of its best (else last) checkpoint. Every decision is read from the run's files, so it is safe to repeat;
 it is also the body of a Ray task.
 
-A minutes budget is the trainer's own `train.budget_minutes`, given to a fresh start with `--set`: the
+A minutes budget is the trainer's own `train.budget_minutes`, given to a fresh start with `--minutes`: the
 trainer saves its training minutes with every checkpoint and counts on from them when resumed, so a
 resumed attempt is just `vlmrl train --resume` and the run's config.yaml is not rewritten for it (only
 the cpu profile's bf16 is dropped on a CPU without it, docs/reliability.md).
@@ -71,7 +71,7 @@ def _train(
         for item in run.overrides:
             argv += ["--set", item]
         if budget.kind == "minutes":
-            argv += ["--set", f"train.budget_minutes={budget.value:g}"]
+            argv += ["--minutes", f"{budget.value:g}"]
     else:
         argv = ["train", "--run-dir", str(paths.run_dir), "--resume"]
     if budget.steps is not None:

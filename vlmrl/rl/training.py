@@ -62,6 +62,7 @@ __all__ = [
     "LAST_DIR",
     "Trainer",
     "TrainingClock",
+    "UNTIL_BUDGET_STEPS",
     "check_run_dir",
     "resolve_config",
 ]
@@ -70,6 +71,9 @@ VALIDATION_FILE = "validation.csv"
 VALIDATION_COLUMNS = ("step", "minutes", "cpu_minutes", "gradient_steps", "SR", "RC", "CR", "CS", "AS", "DS")
 BEST_RULE = "highest validation SR, then highest RC, then lowest CR; a tie keeps the earlier checkpoint"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+# The step count of a run that a time budget ends: out of reach, so the learning-rate schedule (over
+# total_steps) stays at its start, as in every budgeted run measured in docs/results.
+UNTIL_BUDGET_STEPS = 100_000_000
 STAGED_MODEL = "model_{step}_steps.zip.tmp"  # a periodic checkpoint while it is written (hidden: a dot first)
 
 # validate(model, checkpoint zip) -> the summary of its episodes on the validation routes (SR, RC, CR, ...)

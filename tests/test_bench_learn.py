@@ -16,6 +16,7 @@ TINY = [
     "algo.sac.buffer_size=3000",
     "algo.net_arch=[32,32]",
     "train.validation_routes=1",
+    "train.validation_seeds=[0]",
 ]
 
 

@@ -166,6 +166,8 @@ BAD_VALUES = [
     (["train", "--set", "reward.params.theta_min=-inf", "--run-dir", "WORK/run"], "must be a finite number"),
     (["train", "--set", "algo.sac.target_entropy=nan", "--run-dir", "WORK/run"], "should be a finite number"),
     (["train", "--set", "train.budget_minutes=.inf", "--run-dir", "WORK/run"], "train.budget_minutes"),
+    (["train", "--set", "train.validation_seeds=[0,0]", "--run-dir", "WORK/run"], "lists a seed twice"),
+    (["train", "--set", "train.validation_seeds=[]", "--run-dir", "WORK/run"], "train.validation_seeds"),
     (["train", "--minutes", "0", "--run-dir", "WORK/run"], "--minutes must be a positive number of minutes"),
     (["train", "--cpu-minutes", "inf", "--run-dir", "WORK/run"], "--cpu-minutes must be a positive number"),
     (

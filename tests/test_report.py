@@ -32,6 +32,7 @@ TINY_SAC = [
     "train.log_every=25",
     "train.validate_every=100",
     "train.validation_routes=1",
+    "train.validation_seeds=[0]",
     "train.metrics_window=10",
     "train.labeller_queue=64",
 ]

@@ -262,7 +262,7 @@ def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_pa
 
     run_dir = tmp_path / "validated"
     sets = [*SMALL_SAC, "algo.net_arch=[32,32]", "train.validate_every=150", "train.validation_routes=2"]
-    assert train("chen_sac", run_dir, 300, sets) == 0
+    assert train("chen_sac", run_dir, 300, [*sets, "train.validation_seeds=[0,4]"]) == 0
     with open(run_dir / "validation.csv") as handle:
         rows = list(csv.DictReader(handle))
     assert [int(r["step"]) for r in rows] == [150, 300]
@@ -274,7 +274,7 @@ def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_pa
         if validation_key({k: float(ranked[k]) for k in ("SR", "RC", "CR")})
         == validation_key({k: float(r[k]) for k in ("SR", "RC", "CR")})
     )
-    assert best["step"] == int(first_best["step"]) and best["summary"]["episodes"] == 2
+    assert best["step"] == int(first_best["step"]) and best["summary"]["episodes"] == 4  # 2 routes x 2 seeds
     assert saved_timesteps(run_dir / "best" / "model.zip") == best["step"]
     out = tmp_path / "eval"
     argv = ["eval", str(run_dir), "--checkpoint", "best", "--traffic", "regular", "--only-routes", "0"]

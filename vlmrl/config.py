@@ -317,6 +317,12 @@ class TrainConfig(Section):
         "the best checkpoint is kept in best/",
     )
     validation_routes: int = Field(10, ge=1, description="how many of the map's validation routes to drive")
+    validation_seeds: list[Annotated[int, Field(ge=0, le=MAX_SEED)]] = Field(
+        default_factory=lambda: [0, 1, 2],
+        min_length=1,
+        description="traffic seeds of the validation episodes, each route driven once per seed (30 episodes "
+        "picked Town02 checkpoints by their test SR where 10 could not: docs/results)",
+    )
     validate_every_minutes: float | None = Field(
         None,
         gt=0,
@@ -331,6 +337,13 @@ class TrainConfig(Section):
     )
     log_every: int = Field(1_000, ge=1, description="env steps between CSV/TensorBoard rows")
     metrics_window: int = Field(100, ge=1, description="episodes the training metrics average over")
+
+    @field_validator("validation_seeds")
+    @classmethod
+    def _each_seed_once(cls, seeds: list[int]) -> list[int]:
+        if len(set(seeds)) != len(seeds):
+            raise ValueError("lists a seed twice: give each once")
+        return seeds
 
 
 class ProfileConfig(Section):

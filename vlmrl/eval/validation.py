@@ -2,7 +2,8 @@
 
 `validator(config)` is the hook `vlmrl train` hands to the Trainer: it drives a checkpoint's policy
 deterministically on the first `train.validation_routes` validation routes of the training map (spawn
-pairs disjoint from the 10 test routes) at the training density, lights and walkers, one episode each, seed 0. On CARLA it
+pairs disjoint from the 10 test routes) at the training density, lights and walkers, one episode per route for
+each of `train.validation_seeds`. On CARLA it
 connects to the server slot after the training envs' (`vlmrl.worlds.validation_carla`), never to a
 server a training env is ticking.
 """
@@ -20,13 +21,13 @@ from vlmrl.worlds import validation_carla
 
 
 def validation_settings(config: ExperimentConfig) -> EvalSettings:
-    """The validation episodes of a run: its map and density, seed 0, the first N validation routes; on
-    CARLA on the validation server (port slot train.n_envs)."""
+    """The validation episodes of a run: its map and density, its validation seeds, the first N validation
+    routes; on CARLA on the validation server (port slot train.n_envs)."""
     world = config.env.world
     settings = EvalSettings(
         maps=(config.env.map,),
         traffic=(config.env.traffic,),
-        seeds=(0,),
+        seeds=tuple(config.train.validation_seeds),
         routes="validation",
         route_indices=tuple(range(config.train.validation_routes)),
         world=world,

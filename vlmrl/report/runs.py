@@ -44,6 +44,7 @@ IGNORED_KEYS = (
     "train.log_every",
     "train.validate_every",
     "train.validation_routes",
+    "train.validation_seeds",
     "train.metrics_window",
 )
 

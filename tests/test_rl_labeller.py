@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -411,3 +412,22 @@ def test_replay_buffer_n_step_returns_stop_at_episode_ends_and_unlabelled_rows()
             assert sample.dones[i, 0].item() == done
     gate.set()
     labeller.close()
+
+
+def test_replay_buffer_memory_warning_counts_only_what_it_stores(monkeypatch):
+    """SB3 warns when obs + next obs exceed the available memory; this buffer stores the observations once."""
+    import psutil
+
+    probe = LabelledReplayBuffer(1000, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
+    stored = sum(a.nbytes for a in [*probe.observations.values(), probe.actions, probe.rewards, probe.dones])
+    observations = sum(a.nbytes for a in probe.observations.values())
+    real = psutil.virtual_memory()
+    # SB3's own count (observations twice) exceeds both; only the second is too little for this buffer
+    for available, warned in ((stored + observations // 2, False), (stored - 1, True)):
+        monkeypatch.setattr(psutil, "virtual_memory", lambda a=available: real._replace(available=a))
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            LabelledReplayBuffer(1000, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1)
+        messages = [str(w.message) for w in caught]
+        assert not any("apparently enough memory" in m for m in messages), messages
+        assert any("lower algo.sac.buffer_size" in m for m in messages) == warned, messages

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import threading
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,7 @@ from vlmrl.rl.labeller import RewardLabeller
 STATE_INFO_KEY = "state"  # the env's DrivingState after the step
 FRAME_INFO_KEY = "vlm_frame"  # the RGB frame after the step, added by `LabellingInputs` for VLM methods
 BREAK_SCAN_ROWS = 1024  # rows compared at a time when loading whole next observations (25 MB of BEV)
+SB3_MEMORY_WARNING = "This system does not have apparently enough memory"  # counts next observations too
 
 
 def pop_labelling_inputs(infos: list[dict[str, Any]]) -> tuple[DrivingState, np.ndarray | None]:
@@ -47,9 +49,11 @@ class LabelledReplayBuffer(DictReplayBuffer):
     """
 
     def __init__(self, *args: Any, n_steps: int = 1, gamma: float = 0.99, **kwargs: Any) -> None:
-        super().__init__(*args, **kwargs)
         if n_steps < 1:
             raise ValueError(f"n_steps must be at least 1, got {n_steps}")
+        with warnings.catch_warnings():  # SB3's estimate counts the next observations this buffer drops
+            warnings.filterwarnings("ignore", message=SB3_MEMORY_WARNING)
+            super().__init__(*args, **kwargs)
         self.n_steps = n_steps
         self.gamma = gamma
         self.rows_added = 0
@@ -58,6 +62,24 @@ class LabelledReplayBuffer(DictReplayBuffer):
         self.next_observations = {}  # SB3's row-by-row copies, dropped: `next_observations_at` gives them
         # (position, env) -> the next observation, per key, where the next row's observation is not it
         self.breaks: dict[tuple[int, int], dict[str, np.ndarray]] = {}
+        self._warn_if_larger_than_memory()
+
+    def _warn_if_larger_than_memory(self) -> None:
+        """SB3's warning (where psutil is installed, as SB3 has it) with this buffer's own size: observations
+        once, plus actions, rewards and dones."""
+        try:
+            import psutil
+        except ImportError:
+            return
+        arrays = [*self.observations.values(), self.actions, self.rewards, self.dones]
+        needed = sum(array.nbytes for array in arrays)
+        available = psutil.virtual_memory().available
+        if needed > available:
+            warnings.warn(
+                f"the replay buffer needs {needed / 1e9:.2f} GB and this system has {available / 1e9:.2f} GB "
+                "available: lower algo.sac.buffer_size",
+                stacklevel=3,
+            )
 
     @property
     def rows_labelled(self) -> int:

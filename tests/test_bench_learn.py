@@ -35,6 +35,10 @@ TINY = [
         (["--minutes", "1", "--test-scenarios", "cut_in", "--set", "env.world=carla"], "simulator only"),
         (["--minutes", "1", "--test-scenario-traffic", "regular"], "name the presets too"),
         (["--minutes", "1", "--test-scenarios", "cut_in", "--test-scenario-traffic", "heavy"], "'heavy'"),
+        (
+            ["--minutes", "1", "--test-scenarios", "cut_in", "--test-scenario-traffic", "regular,heavy"],
+            "'heavy'",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv, expected):

@@ -29,6 +29,8 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from vlmrl.core.vocabulary import density_list
+
 SR_THRESHOLDS = (0.5, 0.8, 0.9)
 # The SAC micro-benchmark on the development machine (2 cores, quiet, `vlmrl bench sim` on Town02 at
 # 1,294 env steps/s; three runs gave 8.81, 8.61 and 8.80 updates/s). The update is the bottleneck of
@@ -78,7 +80,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         nargs="+",
         default=[],
         metavar="DENSITY",
-        help="drive the --test-scenarios presets in these densities (empty, regular, dense) instead of their own",
+        help="drive the --test-scenarios presets in these densities (empty, regular, dense; comma- or "
+        "space-separated) instead of their own",
     )
     parser.add_argument(
         "--run-dir", type=Path, help="folder for the run folders (default runs/bench-learn-TIME)"
@@ -163,7 +166,7 @@ def _job(args: argparse.Namespace, name: str, root: Path, every: float, index: i
         "run_dir": str(root / f"{index}-{Path(name).stem}"),
         "test_seeds": list(args.test_seeds),
         "test_scenarios": list(args.test_scenarios),
-        "test_scenario_traffic": list(args.test_scenario_traffic),  # empty: each preset's own
+        "test_scenario_traffic": list(density_list(args.test_scenario_traffic)),  # empty: each preset's own
         "pin_core": None if args.vs is None else index % max(os.cpu_count() or 1, 1),
         "progress": not args.no_progress,
     }

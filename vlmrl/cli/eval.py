@@ -18,7 +18,7 @@ from pathlib import Path
 
 from vlmrl.core.errors import UserError
 from vlmrl.core.files import check_output_dir
-from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
+from vlmrl.core.vocabulary import TRAFFIC_DENSITIES, density_list
 from vlmrl.scenarios import ALL, SCENARIO_NAMES, scenario_names
 
 POLICIES = ("autopilot", "random")
@@ -145,18 +145,13 @@ def check_args(args: argparse.Namespace) -> None:
         )
 
 
-def traffic_list(values: list[str]) -> tuple[str, ...]:
-    """Densities from `--traffic` values, each possibly comma-separated."""
-    return tuple(part.strip() for value in values for part in value.split(",") if part.strip())
-
-
 def run(args: argparse.Namespace) -> int:
     """Check every input, run the episodes, print the table and write eval.json."""
     check_args(args)
     from vlmrl.eval.protocol import EVAL_FILE, TIMING_FILE, EvalSettings, PolicySpec, check_jobs
 
     scenarios = scenario_names(args.scenarios) if args.scenarios is not None else None
-    traffic = traffic_list(args.traffic) if args.traffic is not None else DENSITIES
+    traffic = density_list(args.traffic) if args.traffic is not None else DENSITIES
 
     checkpoint = None
     if args.target is not None:

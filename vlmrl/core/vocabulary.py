@@ -14,6 +14,11 @@ POSITIVE_GOAL = "The road is clear with no car accidents"
 NEGATIVE_GOAL = "Two cars have collided with each other on the road"
 
 
+def density_list(values: list[str]) -> tuple[str, ...]:
+    """Density names from command-line values, each possibly comma-separated (`regular,dense` or `regular dense`)."""
+    return tuple(part.strip() for value in values for part in value.split(",") if part.strip())
+
+
 def traffic_count(traffic: str | int) -> int:
     """Number of background vehicles for a density name (empty/regular/dense) or a count."""
     if isinstance(traffic, bool):

@@ -320,8 +320,8 @@ class TrainConfig(Section):
     validation_seeds: list[Annotated[int, Field(ge=0, le=MAX_SEED)]] = Field(
         default_factory=lambda: [0, 1, 2],
         min_length=1,
-        description="traffic seeds of the validation episodes, each route driven once per seed (30 episodes "
-        "picked Town02 checkpoints by their test SR where 10 could not: docs/results)",
+        description="traffic seeds of the validation episodes, each route driven once per seed (on 11 Town02 "
+        "checkpoints, 30 episodes' SR tracked test SR at r 0.78, seed 0 alone at 0.57: docs/results)",
     )
     validate_every_minutes: float | None = Field(
         None,

@@ -2,10 +2,9 @@
 
 `validator(config)` is the hook `vlmrl train` hands to the Trainer: it drives a checkpoint's policy
 deterministically on the first `train.validation_routes` validation routes of the training map (spawn
-pairs disjoint from the 10 test routes) at the training density, lights and walkers, one episode per route for
-each of `train.validation_seeds`. On CARLA it
-connects to the server slot after the training envs' (`vlmrl.worlds.validation_carla`), never to a
-server a training env is ticking.
+pairs disjoint from the 10 test routes) at the training density, lights and walkers, one episode per
+route for each of `train.validation_seeds`. On CARLA it connects to the server slot after the training
+envs' (`vlmrl.worlds.validation_carla`), never to a server a training env is ticking.
 """
 
 from __future__ import annotations

@@ -39,6 +39,10 @@ TINY = [
             ["--minutes", "1", "--test-scenarios", "cut_in", "--test-scenario-traffic", "regular,heavy"],
             "'heavy'",
         ),
+        (
+            ["--minutes", "1", "--test-scenarios", "cut_in", "--test-scenario-traffic", ","],
+            "names no density",
+        ),
     ],
 )
 def test_bad_input_is_one_line_exit_2_and_writes_nothing(tmp_path, capsys, argv, expected):

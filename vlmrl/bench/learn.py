@@ -111,6 +111,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.test_scenarios = list(scenario_names(args.test_scenarios))
     if args.test_scenario_traffic and not args.test_scenarios:
         raise UserError("--test-scenario-traffic sets the density of --test-scenarios: name the presets too")
+    if args.test_scenario_traffic:
+        given = " ".join(args.test_scenario_traffic)
+        args.test_scenario_traffic = list(density_list(args.test_scenario_traffic))
+        if not args.test_scenario_traffic:
+            raise UserError(
+                f"--test-scenario-traffic {given!r} names no density: use some of empty, regular, dense"
+            )
     root = args.run_dir or Path("runs") / time.strftime("bench-learn-%Y%m%d-%H%M%S")
     check_output_dir(root, "--run-dir", writes=(RESULT_FILE,))
     names = [args.config] if args.vs is None else [args.config, args.vs]
@@ -166,7 +173,7 @@ def _job(args: argparse.Namespace, name: str, root: Path, every: float, index: i
         "run_dir": str(root / f"{index}-{Path(name).stem}"),
         "test_seeds": list(args.test_seeds),
         "test_scenarios": list(args.test_scenarios),
-        "test_scenario_traffic": list(density_list(args.test_scenario_traffic)),  # empty: each preset's own
+        "test_scenario_traffic": list(args.test_scenario_traffic),  # empty: each preset's own
         "pin_core": None if args.vs is None else index % max(os.cpu_count() or 1, 1),
         "progress": not args.no_progress,
     }

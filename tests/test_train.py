@@ -302,7 +302,7 @@ def test_timed_validation_alone_validates_also_after_resume(tmp_path):
     the run's config.yaml keeps the new budget."""
     run_dir = tmp_path / "timed"
     sets = [*SMALL_SAC, "algo.net_arch=[32,32]", "train.validate_every=0", "train.validation_routes=1"]
-    sets += ["train.validate_every_minutes=0.05", "train.budget_minutes=0.1"]
+    sets += ["train.validation_seeds=[0]", "train.validate_every_minutes=0.05", "train.budget_minutes=0.1"]
     argv = ["train", "--config", "chen_sac", "--steps", "1000000", "--run-dir", str(run_dir), "--no-progress"]
     assert main([*argv, *(arg for item in sets for arg in ("--set", item))]) == 0
 

@@ -45,6 +45,7 @@ CASES = [
     (["--policy", "wizard"], "unknown policy 'wizard'"),
     (["--policy", "autopilot", "--maps", "no_such_town"], "no_such_town"),
     (["--policy", "autopilot", "--traffic", "empty,rush"], "unknown traffic density 'rush'"),
+    (["--policy", "autopilot", "--traffic", ","], "--traffic ',' names no density"),
     (["--policy", "autopilot", "--episodes-per-route", "0"], "--episodes-per-route must be at least 1"),
     (["--policy", "autopilot", "--jobs", "0"], "--jobs must be at least 1"),
     (["--policy", "autopilot", "--seeds", "-1"], "seeds must be >= 0"),

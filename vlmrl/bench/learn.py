@@ -112,12 +112,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.test_scenario_traffic and not args.test_scenarios:
         raise UserError("--test-scenario-traffic sets the density of --test-scenarios: name the presets too")
     if args.test_scenario_traffic:
-        given = " ".join(args.test_scenario_traffic)
-        args.test_scenario_traffic = list(density_list(args.test_scenario_traffic))
-        if not args.test_scenario_traffic:
-            raise UserError(
-                f"--test-scenario-traffic {given!r} names no density: use some of empty, regular, dense"
-            )
+        args.test_scenario_traffic = list(density_list(args.test_scenario_traffic, "--test-scenario-traffic"))
     root = args.run_dir or Path("runs") / time.strftime("bench-learn-%Y%m%d-%H%M%S")
     check_output_dir(root, "--run-dir", writes=(RESULT_FILE,))
     names = [args.config] if args.vs is None else [args.config, args.vs]

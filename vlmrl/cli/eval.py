@@ -151,7 +151,7 @@ def run(args: argparse.Namespace) -> int:
     from vlmrl.eval.protocol import EVAL_FILE, TIMING_FILE, EvalSettings, PolicySpec, check_jobs
 
     scenarios = scenario_names(args.scenarios) if args.scenarios is not None else None
-    traffic = density_list(args.traffic) if args.traffic is not None else DENSITIES
+    traffic = density_list(args.traffic, "--traffic") if args.traffic is not None else DENSITIES
 
     checkpoint = None
     if args.target is not None:

@@ -14,9 +14,15 @@ POSITIVE_GOAL = "The road is clear with no car accidents"
 NEGATIVE_GOAL = "Two cars have collided with each other on the road"
 
 
-def density_list(values: list[str]) -> tuple[str, ...]:
-    """Density names from command-line values, each possibly comma-separated (`regular,dense` or `regular dense`)."""
-    return tuple(part.strip() for value in values for part in value.split(",") if part.strip())
+def density_list(values: list[str], flag: str) -> tuple[str, ...]:
+    """Density names from the values of command-line option `flag`, each possibly comma-separated
+    (`regular,dense` or `regular dense`); UserError when they name none (`,`)."""
+    names = tuple(part.strip() for value in values for part in value.split(",") if part.strip())
+    if not names:
+        raise UserError(
+            f"{flag} {' '.join(values)!r} names no density: use some of {', '.join(TRAFFIC_DENSITIES)}"
+        )
+    return names
 
 
 def traffic_count(traffic: str | int) -> int:

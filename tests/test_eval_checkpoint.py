@@ -5,10 +5,12 @@ without --force."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from vlmrl.cli import main
@@ -138,10 +140,11 @@ def test_drive_refuses_a_checkpoint_and_a_policy_together(run_dir, capsys):
 
 @pytest.fixture(scope="module")
 def lights_run(tmp_path_factory) -> Path:
-    """A tiny run trained with env.traffic_lights=observe (one BEV channel more) on grid_small."""
+    """A tiny run trained with env.traffic_lights=observe and walkers (a BEV channel more each) and a
+    BEV drawn by coverage (the same shape) on grid_small."""
     run = tmp_path_factory.mktemp("runs") / "chen-lights"
     argv = ["train", "--config", "chen_sac", "--steps", "200", "--run-dir", str(run), "--no-progress"]
-    for item in [*TINY_SAC, "env.traffic_lights=observe", "env.pedestrians=3"]:
+    for item in [*TINY_SAC, "env.traffic_lights=observe", "env.pedestrians=3", "env.bev_coverage=true"]:
         argv += ["--set", item]
     assert main(argv) == 0
     return run
@@ -170,6 +173,7 @@ def test_a_run_trained_with_lights_and_walkers_is_evaluated_and_driven_with_them
     )
     document = json.loads((lights_run / "eval" / "eval.json").read_text())
     assert document["settings"]["traffic_lights"] == "observe" and document["settings"]["pedestrians"] == 3
+    assert document["settings"]["bev_coverage"] is True
     assert "red_light" not in document["driving_score"]["not_measured"]
     capsys.readouterr()
     assert (
@@ -195,8 +199,6 @@ def test_a_checkpoint_without_lights_drives_a_scenario_whose_lights_cycle(run_di
 def test_a_checkpoint_acts_every_action_repeat_steps_and_holds_its_action(run_dir):
     """What evaluation, drive and the reward traces run: the model decides on world steps 0, 3, 6, ... and
     its action is held in between, as `algo.action_repeat` 3 held it in training."""
-    import numpy as np
-
     from vlmrl.rl.checkpoints import checkpoint_actor, load_policy_model
     from vlmrl.worlds import make_env
 
@@ -226,3 +228,33 @@ def test_a_run_trained_with_action_repeat_is_evaluated_with_it(tmp_path, capsys)
     document = json.loads((run / "eval" / "eval.json").read_text())
     assert document["config"]["algo"]["action_repeat"] == 2
     assert [r["route_index"] for r in document["records"]] == [2, 5]
+
+
+def draws_coverage(env) -> bool:
+    """Whether an env's BEV draws boxes by coverage: the ego's edges (3.8 px from its centre) then take
+    values between 0 and 255."""
+    from vlmrl.render.bev import EGO_CHANNEL
+
+    obs, _ = env.reset(seed=0)
+    return not set(np.unique(obs["bev"][EGO_CHANNEL])) <= {0, 255}
+
+
+def test_validation_and_scenario_episodes_draw_the_runs_bev(lights_run):
+    """env.bev_coverage does not change the observation's shape, so no space check would catch an env
+    built without it: training, validation and scenario episodes all draw the run's BEV."""
+    from vlmrl.config import load_config
+    from vlmrl.eval.protocol import EpisodeRunner, PolicySpec, map_routes, plan_tasks
+    from vlmrl.eval.scenarios import plan_scenario_tasks
+    from vlmrl.eval.validation import validation_settings
+    from vlmrl.rl.envs import build_env
+
+    config = load_config(str(lights_run / "config.yaml"))
+    settings = validation_settings(config)
+    tasks = plan_tasks(settings, map_routes(settings))
+    scenario_tasks, _ = plan_scenario_tasks(("queue_ahead",), settings, traffic_given=True)
+    assert draws_coverage(build_env(config, seed=0, with_frames=False))  # the training env
+    runner = EpisodeRunner(PolicySpec("autopilot"))
+    for task in (tasks[0], scenario_tasks[0]):
+        assert task.bev_coverage and draws_coverage(runner.env(task))
+    plain = EpisodeRunner(PolicySpec("autopilot")).env(dataclasses.replace(tasks[0], bev_coverage=False))
+    assert not draws_coverage(plain)

@@ -173,3 +173,34 @@ def test_town02_static_layers_have_roads_and_broken_centre_lines():
     px = np.round((xy - layers.origin_xy) * layers.pixels_per_m).astype(int)
     assert (layers.road[px[:, 1], px[:, 0]] == 255).all()  # every spawn point is on the drivable area
     assert (layers.markings == MARKING_BROKEN).any()
+
+
+def car_ahead_mask(renderer: BevRenderer, gap_m: float) -> np.ndarray:
+    """The vehicles-now mask (0-1) of a 4.5 m car straight ahead, `gap_m` from the ego's front bumper."""
+    ego, car_extent = np.array([50.0, 1.75]), np.array([2.25, 1.0])
+    car = box_corners(ego + [EGO_EXTENT[0] + gap_m + car_extent[0], 0.0], 0.0, car_extent)
+    masks = renderer.render(ego, 0.0, box_corners(ego, 0.0, EGO_EXTENT)[0], np.zeros((0, 2)), [car] * 4)
+    return masks[BEV_CHANNELS.index("vehicles_t-0")] / 255.0
+
+
+def test_coverage_shows_the_gap_to_a_car_ahead_that_whole_pixels_hide(straight):
+    gaps = np.round(np.arange(0.0, 1.41, 0.05), 2)
+    area_px = 4.5 * 2.0 * BEV_SPEC.pixels_per_m**2
+    for coverage in (False, True):
+        masks = [car_ahead_mask(BevRenderer(straight, coverage=coverage), gap) for gap in gaps]
+        alike = [
+            abs(a - b) for i, a in enumerate(gaps) for j, b in enumerate(gaps) if (masks[i] == masks[j]).all()
+        ]
+        rows = [(mask.sum(axis=1) * np.arange(mask.shape[0])).sum() / mask.sum() for mask in masks]
+        fit = np.polyfit(gaps, rows, 1)
+        off_line_px = np.abs(rows - np.polyval(fit, gaps)).max()
+        mass_px = [mask.sum() for mask in masks]
+        if coverage:  # the mask moves with every 0.15 m of gap, its centre on a line, its mass the box's
+            assert max(alike) < 0.15 and off_line_px < 0.15
+            assert fit[0] == pytest.approx(-BEV_SPEC.pixels_per_m, rel=0.05)
+            assert all(area_px <= m <= 1.15 * area_px for m in mass_px)
+        else:  # whole pixels: 0.45 m of gap can leave the mask as it was, and the box is drawn fat
+            assert max(alike) >= 0.4 and off_line_px > 0.3
+            assert min(mass_px) > 1.3 * area_px
+    whole = car_ahead_mask(BevRenderer(straight), 1.0)
+    assert set(np.unique(whole)) == {0.0, 1.0}  # the default keeps its 0 / 255 masks

@@ -124,6 +124,12 @@ class EnvConfig(Section):
         "critic bootstraps its value) instead of failing with the terminal penalty, as the paper's does; "
         "off, since on Town02 the agent then learned to stand (docs/results)",
     )
+    bev_coverage: bool = Field(
+        False,
+        description="the BEV draws vehicles and walkers by the share of each pixel they cover (0.16 m "
+        "steps) instead of whole pixels (0.625 m steps, so a gap of 0.3 m ahead looks like one of 0.7 m); "
+        "the policy's observation, so evaluation always uses the run's",
+    )
 
 
 class CarlaConfig(Section):

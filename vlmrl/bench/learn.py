@@ -192,7 +192,7 @@ def _check(job: dict[str, Any]):
 
 def _scenario_settings(job: dict[str, Any], config):
     """EvalSettings of the scenario test: the run's map, the --test-scenario-traffic densities (else the
-    presets' own), SCENARIO_EPISODES seeds, the run's lights and walkers."""
+    presets' own), SCENARIO_EPISODES seeds, the run's lights, walkers and BEV."""
     from vlmrl.eval.protocol import EvalSettings
     from vlmrl.eval.scenarios import preset_maps_and_traffic
 
@@ -203,6 +203,7 @@ def _scenario_settings(job: dict[str, Any], config):
         seeds=tuple(range(SCENARIO_EPISODES)),
         traffic_lights=config.env.traffic_lights,
         pedestrians=config.env.pedestrians,
+        bev_coverage=config.env.bev_coverage,
     )
 
 
@@ -272,6 +273,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
         carla=config.carla if config.env.world == "carla" else None,
         traffic_lights=config.env.traffic_lights,
         pedestrians=config.env.pedestrians,
+        bev_coverage=config.env.bev_coverage,
     )
     settings.check()
     routes = protocol.map_routes(settings)

@@ -156,6 +156,7 @@ def run(args: argparse.Namespace) -> int:
     from vlmrl.worlds import make_env
 
     lights, walkers = args.traffic_lights, args.pedestrians
+    coverage = checkpoint is not None and checkpoint.config.env.bev_coverage  # the policy's BEV, always
     if checkpoint is not None:  # the observation the policy was trained with, unless asked otherwise
         lights = lights if lights is not None else checkpoint.config.env.traffic_lights
         walkers = walkers if walkers is not None else checkpoint.config.env.pedestrians
@@ -170,6 +171,7 @@ def run(args: argparse.Namespace) -> int:
             seed=args.seed,
             traffic_lights=lights,
             pedestrians=walkers,
+            bev_coverage=coverage,
         )
     else:
         map_name = args.map if checkpoint is None else args.map or checkpoint.config.env.map
@@ -181,6 +183,7 @@ def run(args: argparse.Namespace) -> int:
             routes=args.routes,
             traffic_lights=lights or "off",
             pedestrians=walkers or 0,
+            bev_coverage=coverage,
         )
     if args.start is not None:
         env.check_spawn_index(args.start, "start")

@@ -168,11 +168,12 @@ def run(args: argparse.Namespace) -> int:
             )
         carla = checkpoint.config.carla if world == "carla" else None  # the run's host and first server
         lights, walkers = checkpoint.config.env.traffic_lights, checkpoint.config.env.pedestrians
+        coverage = checkpoint.config.env.bev_coverage
     else:
         policy = PolicySpec(args.policy)
         maps = tuple(args.maps or [DEFAULT_MAP])
         world, carla = "sim", None
-        lights, walkers = "off", 0
+        lights, walkers, coverage = "off", 0, False
     if scenarios is not None:
         from vlmrl.eval.scenarios import preset_maps_and_traffic
 
@@ -191,6 +192,7 @@ def run(args: argparse.Namespace) -> int:
         carla=carla,
         traffic_lights=args.traffic_lights if args.traffic_lights is not None else lights,
         pedestrians=args.pedestrians if args.pedestrians is not None else walkers,
+        bev_coverage=coverage,
     )
     settings.check()
     check_jobs(args.jobs, world)

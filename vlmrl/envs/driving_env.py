@@ -119,10 +119,12 @@ class DrivingEnv(gym.Env):
         success_radius_m: float = 5.0,
         reward_fn: Callable[[DrivingState], float] | None = None,
         bev_spec: ViewSpec = BEV_SPEC,
+        bev_coverage: bool = False,
         frame_spec: ViewSpec = FRAME_SPEC,
         bev_renderer: BevRenderer | None = None,
     ) -> None:
-        """`bev_renderer` replaces the default rasteriser for `bev_spec` (to change or instrument the BEV)."""
+        """`bev_coverage` draws the BEV's vehicles and walkers by pixel coverage (`BevRenderer`'s `coverage`);
+        `bev_renderer` replaces the default rasteriser for `bev_spec` (to change or instrument the BEV)."""
         if render_mode not in (None, "rgb_array"):
             raise UserError(f"unknown render_mode {render_mode!r}: use 'rgb_array' or leave it unset")
         if traffic_lights not in TRAFFIC_LIGHT_MODES:
@@ -150,7 +152,11 @@ class DrivingEnv(gym.Env):
         self.success_radius_m = success_radius_m
         self.reward_fn = reward_fn
         self._bev = bev_renderer or BevRenderer(
-            world.graph, bev_spec, stop_lines=traffic_lights != "off", pedestrians=pedestrians > 0
+            world.graph,
+            bev_spec,
+            stop_lines=traffic_lights != "off",
+            pedestrians=pedestrians > 0,
+            coverage=bev_coverage,
         )
         self._red_lights = RedLightMonitor(world.graph) if traffic_lights != "off" else None
         self._frame_renderer = FrameRenderer(world.graph, frame_spec)

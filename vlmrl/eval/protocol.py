@@ -112,6 +112,7 @@ class EpisodeTask:
     carla: CarlaConfig | None = None  # the server of a CARLA world (see EvalSettings)
     traffic_lights: str = "off"
     pedestrians: int = 0
+    bev_coverage: bool = False  # env.bev_coverage of the policy's run
     scenario: str | None = None  # a scenario preset's episode (vlmrl.eval.scenarios): route_index = its spot
 
     def where(self) -> dict[str, Any]:
@@ -145,6 +146,7 @@ class EvalSettings:
     carla: CarlaConfig | None = None
     traffic_lights: str = "off"  # env.traffic_lights: off, observe or obey
     pedestrians: int = 0  # env.pedestrians
+    bev_coverage: bool = False  # env.bev_coverage: the policy's observation, always its run's
 
     def check(self) -> None:
         """UserError for any value that cannot be evaluated (before any work is done)."""
@@ -244,6 +246,7 @@ def plan_tasks(settings: EvalSettings, routes: dict[str, list[dict[str, Any]]]) 
             carla=settings.carla,
             traffic_lights=settings.traffic_lights,
             pedestrians=settings.pedestrians,
+            bev_coverage=settings.bev_coverage,
         )
         for name in settings.maps
         for density in settings.traffic
@@ -267,9 +270,10 @@ def eval_env(
     carla: CarlaConfig | None,
     traffic_lights: str = "off",
     pedestrians: int = 0,
+    bev_coverage: bool = False,
 ):
     """An eval-mode env on `map_name`: on CARLA connected to `carla`'s first server, as training's env 0;
-    lights and walkers as env.traffic_lights and env.pedestrians."""
+    lights, walkers and BEV as env.traffic_lights, env.pedestrians and env.bev_coverage."""
     from vlmrl.worlds import make_env
 
     return make_env(
@@ -278,6 +282,7 @@ def eval_env(
         world=world,
         traffic_lights=traffic_lights,
         pedestrians=pedestrians,
+        bev_coverage=bev_coverage,
         eval_mode=True,
         seed=0,  # every episode's reset reseeds the world; 0 keeps construction the same everywhere
         success_radius_m=SUCCESS_RADIUS_M,
@@ -295,7 +300,13 @@ def check_policy(policy: PolicySpec, settings: EvalSettings) -> Any:
     model = load_policy_model(policy.model_path, policy.algo)
     for name in settings.maps:
         env = eval_env(
-            name, "empty", settings.world, settings.carla, settings.traffic_lights, settings.pedestrians
+            name,
+            "empty",
+            settings.world,
+            settings.carla,
+            settings.traffic_lights,
+            settings.pedestrians,
+            settings.bev_coverage,
         )
         try:
             check_spaces(model, env, policy.model_path, f"the env on map {name!r}")
@@ -310,7 +321,7 @@ class EpisodeRunner:
 
     def __init__(self, policy: PolicySpec, model: Any = None) -> None:
         self.policy = policy
-        self.envs: dict[tuple[str, str, str, str, int, str | None], Any] = {}
+        self.envs: dict[tuple[str, str, str, str, int, bool, str | None], Any] = {}
         self.model = model
         self.torch_threads: int | None = None
         if policy.kind == "checkpoint":
@@ -324,15 +335,29 @@ class EpisodeRunner:
                 self.model = load_policy_model(policy.model_path, policy.algo)
 
     def env(self, task: EpisodeTask):
-        """The env for a task's map, density, world, lights and walkers, built on first use."""
-        key = (task.map, task.traffic, task.world, task.traffic_lights, task.pedestrians, task.scenario)
+        """The env for a task's map, density, world, lights, walkers and BEV, built on first use."""
+        key = (
+            task.map,
+            task.traffic,
+            task.world,
+            task.traffic_lights,
+            task.pedestrians,
+            task.bev_coverage,
+            task.scenario,
+        )
         if task.scenario is not None and key not in self.envs:
             from vlmrl.eval.scenarios import scenario_env
 
             self.envs[key] = scenario_env(task)
         if key not in self.envs:
             self.envs[key] = eval_env(
-                task.map, task.traffic, task.world, task.carla, task.traffic_lights, task.pedestrians
+                task.map,
+                task.traffic,
+                task.world,
+                task.carla,
+                task.traffic_lights,
+                task.pedestrians,
+                task.bev_coverage,
             )
         return self.envs[key]
 

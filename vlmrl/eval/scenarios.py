@@ -41,8 +41,8 @@ def scenario_record(record: RouteEpisode, outcome: dict[str, Any]) -> ScenarioEp
 
 
 def scenario_env(task: EpisodeTask):
-    """The ScenarioEnv of a scenario task: the task's observation of lights and its walkers (the policy's
-    settings; the preset's world runs its lights either way)."""
+    """The ScenarioEnv of a scenario task: the task's observation of lights, its walkers and BEV (the
+    policy's settings; the preset's world runs its lights either way)."""
     from vlmrl.scenarios.registry import make_scenario_env
 
     assert task.scenario is not None  # only scenario tasks come here
@@ -53,6 +53,7 @@ def scenario_env(task: EpisodeTask):
         seed=0,  # every episode's reset reseeds the world, as in eval_env
         traffic_lights=task.traffic_lights,
         pedestrians=task.pedestrians,
+        bev_coverage=task.bev_coverage,
         success_radius_m=SUCCESS_RADIUS_M,
     )
 
@@ -104,6 +105,7 @@ def plan_scenario_tasks(
                                 max_steps=settings.max_steps,
                                 traffic_lights=settings.traffic_lights,
                                 pedestrians=settings.pedestrians,
+                                bev_coverage=settings.bev_coverage,
                                 scenario=name,
                             )
                         )

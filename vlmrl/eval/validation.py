@@ -33,6 +33,7 @@ def validation_settings(config: ExperimentConfig) -> EvalSettings:
         carla=validation_carla(config.carla, config.train.n_envs) if world == "carla" else None,
         traffic_lights=config.env.traffic_lights,
         pedestrians=config.env.pedestrians,
+        bev_coverage=config.env.bev_coverage,
     )
     settings.check()
     return settings

@@ -24,6 +24,12 @@ Channels (ordered like the reference: static layers first, vehicle history oldes
   square at 1.6 px/m: a 0.5 m person would otherwise vanish between pixels). With both the mask is
   10 x 56 x 56 = 31,360 B, so a 100k-transition buffer's masks take 6.27 GB, over the 6 GB budget.
 Static layers come from the per-map cache (`static.py`) with one `cv2.warpAffine` per step.
+
+Vehicles and walkers fill whole pixels (255 or 0) by default, so their edges move in 0.625 m steps: a car
+straight ahead of the ego draws the same mask at gaps up to 0.45 m apart, and a box fills up to half a
+pixel more on each side than it covers (tests/test_render.py). With `coverage` each of their pixels holds
+the share of it they cover instead (4 x 4 sub-pixels, 0.16 m steps; env.bev_coverage), at about 0.2 ms
+more per step.
 """
 
 from __future__ import annotations
@@ -58,6 +64,7 @@ STOP_LINE_WIDTH_M = 1.0
 STOP_LINE_REACH_MARGIN_M = 10.0  # lines whose end lies this far beyond the view's reach may still cross it
 MIN_WALKER_HALF_PX = 1.0  # a walker's box is drawn at least this many pixels to each side of its centre
 HISTORY_STEPS = (15, 10, 5, 0)  # steps back of each vehicle channel, oldest first
+COVERAGE_SUBPIXELS = 4  # sub-pixels per pixel side of the boxes `coverage` draws
 ROUTE_WIDTH_M = 2.0
 ROUTE_BEHIND_POINTS = 3  # route waypoints kept behind the current one (so the band reaches the ego)
 
@@ -110,8 +117,13 @@ def compose(outer: np.ndarray, inner: np.ndarray) -> np.ndarray:
     return np.hstack([outer[:, :2] @ inner[:, :2], (outer[:, :2] @ inner[:, 2] + outer[:, 2])[:, None]])
 
 
-def fill_boxes(canvases: list[np.ndarray], corners_px: np.ndarray, canvas_of_box: np.ndarray, value) -> None:
-    """Fill each box (N,4,2 view pixels) that touches its canvas (canvases[canvas_of_box[i]])."""
+def fill_boxes(
+    canvases: list[np.ndarray], corners_px: np.ndarray, canvas_of_box: np.ndarray, value, supersample: int = 1
+) -> None:
+    """Fill each box (N,4,2 view pixels) that touches its canvas (canvases[canvas_of_box[i]]).
+
+    With `supersample` k > 1 a pixel gets `value` times the share of its k x k sub-pixel centres that lie
+    in a box (its area coverage), so an edge moves in steps of 1/k pixel instead of whole pixels."""
     if len(corners_px) == 0:
         return
     size_h, size_w = canvases[0].shape[:2]
@@ -120,19 +132,34 @@ def fill_boxes(canvases: list[np.ndarray], corners_px: np.ndarray, canvas_of_box
         (hi[:, 0] >= -0.5) & (hi[:, 1] >= -0.5) & (lo[:, 0] <= size_w - 0.5) & (lo[:, 1] <= size_h - 0.5)
     )
     index = np.flatnonzero(visible)
-    fixed = np.round(corners_px[index] * (1 << SUBPIXEL_BITS)).astype(np.int32)
-    for poly, canvas in zip(fixed, canvas_of_box[index].tolist(), strict=True):
-        cv2.fillConvexPoly(canvases[canvas], poly, value, cv2.LINE_8, SUBPIXEL_BITS)
+    k = supersample
+    # View pixel centres are at integers; sub-pixel j of pixel c is centred at c + (j - (k - 1) / 2) / k.
+    fixed = np.round((corners_px[index] * k + (k - 1) / 2) * (1 << SUBPIXEL_BITS)).astype(np.int32)
+    owners = canvas_of_box[index].tolist()
+    fine = {c: np.zeros((size_h * k, size_w * k), np.uint8) for c in set(owners)} if k > 1 else {}
+    for poly, canvas in zip(fixed, owners, strict=True):
+        cv2.fillConvexPoly(fine.get(canvas, canvases[canvas]), poly, value, cv2.LINE_8, SUBPIXEL_BITS)
+    for canvas, sub in fine.items():  # each pixel: the mean of its k x k sub-pixels
+        coverage = cv2.resize(sub, (size_w, size_h), interpolation=cv2.INTER_AREA)
+        np.maximum(canvases[canvas], coverage, out=canvases[canvas])
 
 
 class BevRenderer:
     """Renders the (C, H, W) masks of one map; the static layers are shared by all renderers of the map.
-    `stop_lines` / `pedestrians` add those channels (see the module docstring)."""
+    `stop_lines` / `pedestrians` add those channels, `coverage` draws boxes by pixel coverage (see the
+    module docstring)."""
 
     def __init__(
-        self, graph, spec: ViewSpec = BEV_SPEC, *, stop_lines: bool = False, pedestrians: bool = False
+        self,
+        graph,
+        spec: ViewSpec = BEV_SPEC,
+        *,
+        stop_lines: bool = False,
+        pedestrians: bool = False,
+        coverage: bool = False,
     ) -> None:
         self.spec = spec
+        self.subpixels = COVERAGE_SUBPIXELS if coverage else 1
         self.layers: StaticLayers = static_layers(graph, spec.pixels_per_m)
         self.channels = bev_channels(stop_lines, pedestrians)
         self._line_signal = np.asarray(graph.signal_lanes[:, 0], dtype=np.int64)
@@ -181,7 +208,7 @@ class BevRenderer:
         boxes = np.concatenate([*vehicles, ego_corners[None]])
         channel = np.repeat(np.arange(3, 3 + len(vehicles) + 1), [*(len(v) for v in vehicles), 1])
         channel[-1] = EGO_CHANNEL
-        fill_boxes(list(masks), apply_affine(world_view, boxes), channel, 255)
+        fill_boxes(list(masks), apply_affine(world_view, boxes), channel, 255, self.subpixels)
         if self._lines is not None:
             if signal_states is None:
                 raise ValueError("a BEV with the stop-line channel needs the lights' signal_states")
@@ -190,7 +217,7 @@ class BevRenderer:
         if PEDESTRIAN_CHANNEL in self.channels and walkers is not None and len(walkers.xy):
             corners = apply_affine(world_view, walkers.corners(MIN_WALKER_HALF_PX / self.spec.pixels_per_m))
             pedestrians = masks[self.channels.index(PEDESTRIAN_CHANNEL)]
-            fill_boxes([pedestrians], corners, np.zeros(len(corners), np.int64), 255)
+            fill_boxes([pedestrians], corners, np.zeros(len(corners), np.int64), 255, self.subpixels)
         return masks
 
     def _draw_stop_lines(

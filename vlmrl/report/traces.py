@@ -192,6 +192,7 @@ class TraceRunner:
             request.map,
             request.traffic,
             world=request.world,
+            bev_coverage=config.env.bev_coverage,
             eval_mode=True,
             seed=0,
             success_radius_m=SUCCESS_RADIUS_M,

@@ -64,6 +64,7 @@ def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int 
         pedestrians=config.env.pedestrians,
         stall_time_s=config.env.stall_time_s,
         stall_truncates=config.env.stall_truncates,
+        bev_coverage=config.env.bev_coverage,
         seed=seed,
         world_kwargs=world_kwargs,
         disable_env_checker=True,

@@ -127,8 +127,8 @@ class EnvConfig(Section):
     bev_coverage: bool = Field(
         False,
         description="the BEV draws vehicles and walkers by the share of each pixel they cover (0.16 m "
-        "steps) instead of whole pixels (0.625 m steps, so a gap of 0.3 m ahead looks like one of 0.7 m); "
-        "the policy's observation, so evaluation always uses the run's",
+        "steps) instead of whole pixels (0.625 m steps: gaps to a car ahead up to 0.45 m apart draw the "
+        "same mask); the policy's observation, so evaluation always uses the run's",
     )
 
 

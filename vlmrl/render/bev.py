@@ -26,8 +26,8 @@ Channels (ordered like the reference: static layers first, vehicle history oldes
 Static layers come from the per-map cache (`static.py`) with one `cv2.warpAffine` per step.
 
 Vehicles and walkers fill whole pixels (255 or 0) by default, so their edges move in 0.625 m steps: a car
-straight ahead of the ego draws the same mask at gaps up to 0.45 m apart, and a box fills up to half a
-pixel more on each side than it covers (tests/test_render.py). With `coverage` each of their pixels holds
+straight ahead of the ego draws the same mask at gaps up to 0.45 m apart, and a box fills 1.4-1.6 times
+the pixels it covers (tests/test_render.py). With `coverage` each of their pixels holds
 the share of it they cover instead (4 x 4 sub-pixels, 0.16 m steps; env.bev_coverage), at about 0.2 ms
 more per step.
 """

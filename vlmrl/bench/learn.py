@@ -193,7 +193,7 @@ def _check(job: dict[str, Any]):
 def _scenario_settings(job: dict[str, Any], config):
     """EvalSettings of the scenario test: the run's map, the --test-scenario-traffic densities (else the
     presets' own), SCENARIO_EPISODES seeds, the run's lights, walkers and BEV."""
-    from vlmrl.eval.protocol import EvalSettings
+    from vlmrl.eval.protocol import EvalSettings, run_observation
     from vlmrl.eval.scenarios import preset_maps_and_traffic
 
     return EvalSettings(
@@ -201,9 +201,7 @@ def _scenario_settings(job: dict[str, Any], config):
         traffic=tuple(job["test_scenario_traffic"])
         or preset_maps_and_traffic(tuple(job["test_scenarios"]))[1],
         seeds=tuple(range(SCENARIO_EPISODES)),
-        traffic_lights=config.env.traffic_lights,
-        pedestrians=config.env.pedestrians,
-        bev_coverage=config.env.bev_coverage,
+        **run_observation(config.env),
     )
 
 
@@ -255,7 +253,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
     if job["pin_core"] is not None and hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {job["pin_core"]})
     from vlmrl.eval import protocol
-    from vlmrl.eval.protocol import EvalSettings, PolicySpec
+    from vlmrl.eval.protocol import EvalSettings, PolicySpec, run_observation
     from vlmrl.metrics import collisions_by_manner, summarize_routes
     from vlmrl.rl.checkpoints import resolve_checkpoint
     from vlmrl.rl.training import VALIDATION_FILE, Trainer
@@ -271,9 +269,7 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
         seeds=tuple(job["test_seeds"]),
         world=config.env.world,
         carla=config.carla if config.env.world == "carla" else None,
-        traffic_lights=config.env.traffic_lights,
-        pedestrians=config.env.pedestrians,
-        bev_coverage=config.env.bev_coverage,
+        **run_observation(config.env),
     )
     settings.check()
     routes = protocol.map_routes(settings)

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from vlmrl.config import MAX_PEDESTRIANS, TRAFFIC_LIGHT_MODES, CarlaConfig
+from vlmrl.config import MAX_PEDESTRIANS, TRAFFIC_LIGHT_MODES, CarlaConfig, EnvConfig
 from vlmrl.core.errors import UserError
 from vlmrl.core.state import Termination
 from vlmrl.core.vocabulary import TRAFFIC_DENSITIES
@@ -195,6 +195,15 @@ class EvalSettings:
         if self.world == "carla":
             data["carla"] = (self.carla or CarlaConfig()).model_dump(mode="json")
         return {key: list(value) if isinstance(value, tuple) else value for key, value in data.items()}
+
+
+def run_observation(env: EnvConfig) -> dict[str, Any]:
+    """The EvalSettings fields a run's env config fixes for its policy: lights, walkers and BEV drawing."""
+    return {
+        "traffic_lights": env.traffic_lights,
+        "pedestrians": env.pedestrians,
+        "bev_coverage": env.bev_coverage,
+    }
 
 
 def episode_seed(seed: int, route_index: int, repeat: int) -> int:

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from vlmrl.config import ExperimentConfig
-from vlmrl.eval.protocol import EvalSettings, PolicySpec, map_routes, plan_tasks, run_tasks
+from vlmrl.eval.protocol import EvalSettings, PolicySpec, map_routes, plan_tasks, run_observation, run_tasks
 from vlmrl.metrics import summarize_routes
 from vlmrl.rl.training import Validator
 from vlmrl.worlds import validation_carla
@@ -31,9 +31,7 @@ def validation_settings(config: ExperimentConfig) -> EvalSettings:
         route_indices=tuple(range(config.train.validation_routes)),
         world=world,
         carla=validation_carla(config.carla, config.train.n_envs) if world == "carla" else None,
-        traffic_lights=config.env.traffic_lights,
-        pedestrians=config.env.pedestrians,
-        bev_coverage=config.env.bev_coverage,
+        **run_observation(config.env),
     )
     settings.check()
     return settings

@@ -153,7 +153,7 @@ def lights_run(tmp_path_factory) -> Path:
 def test_a_run_trained_with_lights_and_walkers_is_evaluated_and_driven_with_them(
     lights_run, tmp_path, capsys
 ):
-    """Training, eval and drive all build the run's env: the checkpoint fits it without any flag."""
+    """Training, eval, its reward trace and drive all build the run's env: the checkpoint fits it without any flag."""
     assert (
         main(
             [
@@ -175,6 +175,25 @@ def test_a_run_trained_with_lights_and_walkers_is_evaluated_and_driven_with_them
     assert document["settings"]["traffic_lights"] == "observe" and document["settings"]["pedestrians"] == 3
     assert document["settings"]["bev_coverage"] is True
     assert "red_light" not in document["driving_score"]["not_measured"]
+    report = tmp_path / "report"
+    assert (
+        main(
+            [
+                "report",
+                str(lights_run),
+                "-o",
+                str(report),
+                "--traces",
+                "1",
+                "--bootstrap-reps",
+                "500",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    (trace,) = (report / "traces").glob("*.csv")  # the evaluated episode rerun in the env it was driven in
+    assert len(trace.read_text().splitlines()) - 1 == document["records"][0]["steps"]
     capsys.readouterr()
     assert (
         main(["drive", str(lights_run), "--start", "2", "--goal", "5", "--traffic", "empty", "--json"]) == 0

@@ -46,6 +46,7 @@ class TraceRequest:
     world: str
     model_path: Path
     which: str
+    observation: dict[str, Any]  # the episode's lights, walkers and BEV drawing (run_observation's keys)
     record: dict[str, Any] | None = None  # the eval.json record of this episode, when there is one
 
     @property
@@ -92,7 +93,7 @@ def plan_traces(
 ) -> tuple[list[TraceRequest], list[str]]:
     """The episodes to rerun: per group its first run that has a checkpoint, on the first `per_method`
     test routes (or the given route indices); plus notes on groups left without a trace."""
-    from vlmrl.eval.protocol import EvalSettings, map_routes
+    from vlmrl.eval.protocol import EvalSettings, map_routes, run_observation
     from vlmrl.rl.checkpoints import resolve_checkpoint
 
     requests: list[TraceRequest] = []
@@ -118,6 +119,9 @@ def plan_traces(
         traffic = settings["traffic"][0] if evaluated_test else run.config.env.traffic
         eval_seed = int(settings["seeds"][0]) if evaluated_test else 0
         world = settings.get("world", run.config.env.world) if evaluated_test else run.config.env.world
+        observation = run_observation(run.config.env)
+        if evaluated_test:  # as that evaluation drove (`vlmrl eval` may override lights and walkers)
+            observation.update({key: settings[key] for key in observation if key in settings})
         if routes is not None:
             indices = list(routes)
         elif evaluated_test and settings.get("route_indices"):
@@ -142,6 +146,7 @@ def plan_traces(
                     world=world,
                     model_path=model_path,
                     which=which,
+                    observation=observation,
                     record=record,
                 )
             )
@@ -192,7 +197,7 @@ class TraceRunner:
             request.map,
             request.traffic,
             world=request.world,
-            bev_coverage=config.env.bev_coverage,
+            **request.observation,
             eval_mode=True,
             seed=0,
             success_radius_m=SUCCESS_RADIUS_M,

@@ -158,6 +158,15 @@ def test_traces_rerun_the_evaluated_episode(suite, report):
     low, high = params["theta_min"], params["theta_max"]
     assert np.allclose(norm, np.clip((score - low) / (high - low), 0, 1), atol=1e-4)
     assert "sim_positive" not in traces["Chen-SAC_seed0_route0"][0]
+    for config, label in RUNS.values():  # the critic's expectation beside what the episode paid
+        rows = traces[f"{label}_seed0_route0"]
+        reward, value, paid = (
+            np.array([float(r[k]) for r in rows]) for k in ("reward", "value", "return_to_go")
+        )
+        gamma = load_config(config).algo.gamma
+        assert np.allclose(paid[:-1], reward[:-1] + gamma * paid[1:], rtol=1e-4, atol=1e-4)
+        assert paid[-1] == pytest.approx(reward[-1], rel=1e-4)
+        assert np.isfinite(value).all() and np.ptp(value) > 0
     assert "ended by" in (report / "index.md").read_text()
 
 

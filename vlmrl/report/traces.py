@@ -6,7 +6,9 @@ one torch thread), or, for a run without eval.json, that episode on the run's ma
 evaluation seed 0. Every step records the VLM frame and the DrivingState; afterwards the frames are
 embedded and the run's own reward method gives, per step, the similarity to each of its prompts, its
 raw score (the CLG score for VLM-RL), the normalised score (Eq. 10) where it has one, and the final
-reward that training would have labelled. Methods without a VLM get speed and reward only.
+reward that training would have labelled. Methods without a VLM get speed and reward only. Beside the
+reward, the learner's own expectation (SAC's Q of the action taken, PPO's V) is drawn against the
+discounted return the episode then paid: where the two part, the critic did not see what was coming.
 """
 
 from __future__ import annotations
@@ -74,6 +76,20 @@ class Trace:
     thresholds: tuple[float, float] | None = None
     score_label: str = "score"
     method_name: str = ""
+    value: np.ndarray | None = None  # the learner's expectation before each step: SAC min-Q(s, a), PPO V(s)
+    value_label: str = ""
+    gamma: float = 1.0
+
+    @property
+    def return_to_go(self) -> np.ndarray:
+        """G_t = r_t + gamma * G_(t+1): what the episode paid from each step on, with the learner's gamma
+        (cut at the episode's end, where a time limit leaves the rest to the critic's bootstrap)."""
+        out = np.zeros_like(self.reward)
+        running = 0.0
+        for i in range(len(self.reward) - 1, -1, -1):
+            running = float(self.reward[i]) + self.gamma * running
+            out[i] = running
+        return out
 
     @property
     def steps(self) -> int:
@@ -211,10 +227,12 @@ class TraceRunner:
                 seed=episode_seed(request.eval_seed, route["index"], 0),
                 options={"route": (route["start"], route["goal"])},
             )
-            states, frames, termination = [], [], None
+            states, frames, values, termination = [], [], [], None
             act = checkpoint_actor(model, config.algo.action_repeat)
             while termination is None:
-                obs, _, terminated, truncated, info = env.step(act(env, obs))
+                action = act(env, obs)
+                values.append(learner_value(model, obs, action))
+                obs, _, terminated, truncated, info = env.step(action)
                 state = info["state"]
                 states.append(state)
                 frames.append(np.array(env.vlm_frame(), copy=True))
@@ -240,6 +258,9 @@ class TraceRunner:
             success=bool(np.asarray(stacked.success)[-1]),
             collision_step=int(collided[0]) + 1 if len(collided) else None,
             method_name=getattr(method, "paper_name", method.name),
+            value=np.asarray(values, dtype=np.float64),
+            value_label="Q(s, a), min of the twin critics" if config.algo.name == "sac" else "V(s)",
+            gamma=float(model.gamma),
         )
         score = None
         if method.needs_vlm:
@@ -275,6 +296,19 @@ class TraceRunner:
         return self._encoders[name]
 
 
+def learner_value(model: Any, obs: Any, action: np.ndarray) -> float:
+    """What the learner expects from `obs` on: SAC's min over its twin critics of Q(obs, action), PPO's V(obs)."""
+    import torch
+
+    obs_tensor, _ = model.policy.obs_to_tensor(obs)
+    with torch.no_grad():
+        if hasattr(model, "critic"):
+            scaled = model.policy.scale_action(np.asarray(action, dtype=np.float32)[None])
+            q = model.critic(obs_tensor, torch.as_tensor(scaled, device=model.device))
+            return float(torch.min(torch.cat(q, dim=1)).item())
+        return float(model.policy.predict_values(obs_tensor).item())
+
+
 def marked_steps(trace: Trace, count: int = STRIP_FRAMES) -> list[int]:
     """Evenly spaced steps (1-based) over the episode, plus the collision step, ascending and unique."""
     spaced = np.linspace(1, trace.steps, min(count, trace.steps)).round().astype(int).tolist()
@@ -284,7 +318,8 @@ def marked_steps(trace: Trace, count: int = STRIP_FRAMES) -> list[int]:
 
 
 def write_trace_csv(trace: Trace, path: Path) -> Path:
-    """step, time_s, speed_kmh, sim_<role>..., score, normalised, target_speed_kmh, reward."""
+    """step, time_s, speed_kmh, sim_<role>..., score, normalised, target_speed_kmh, reward, value,
+    return_to_go."""
     columns: dict[str, np.ndarray] = {
         "step": np.arange(1, trace.steps + 1),
         "time_s": np.arange(1, trace.steps + 1) * trace.dt,
@@ -299,6 +334,9 @@ def write_trace_csv(trace: Trace, path: Path) -> Path:
     if trace.target_speed_kmh is not None:
         columns["target_speed_kmh"] = trace.target_speed_kmh
     columns["reward"] = trace.reward
+    if trace.value is not None:
+        columns["value"] = trace.value
+        columns["return_to_go"] = trace.return_to_go
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(list(columns))
@@ -339,6 +377,12 @@ def plot_trace(trace: Trace, out: Path) -> Path:
     panels.append(
         ("reward", "final reward", [(f"reward ({trace.method_name})", trace.reward, {"color": "black"})])
     )
+    if trace.value is not None:
+        value: Series = [
+            (f"learner's {trace.value_label}", trace.value, {"color": "tab:brown"}),
+            (f"return paid from here (γ = {trace.gamma:g})", trace.return_to_go, {"color": "black"}),
+        ]
+        panels.append(("value", "return", value))
     marks = marked_steps(trace)
     width, left, right = 12.0, 0.07, 0.77
     frame_in = min((right - left) * width / len(marks), 1.9)  # each frame square, at most 1.9 in

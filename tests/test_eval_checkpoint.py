@@ -153,7 +153,8 @@ def lights_run(tmp_path_factory) -> Path:
 def test_a_run_trained_with_lights_and_walkers_is_evaluated_and_driven_with_them(
     lights_run, tmp_path, capsys
 ):
-    """Training, eval, its reward trace and drive all build the run's env: the checkpoint fits it without any flag."""
+    """Training, eval, its reward trace and drive all build the run's env: the checkpoint fits it without
+    any flag."""
     assert (
         main(
             [
@@ -176,22 +177,18 @@ def test_a_run_trained_with_lights_and_walkers_is_evaluated_and_driven_with_them
     assert document["settings"]["bev_coverage"] is True
     assert "red_light" not in document["driving_score"]["not_measured"]
     report = tmp_path / "report"
-    assert (
-        main(
-            [
-                "report",
-                str(lights_run),
-                "-o",
-                str(report),
-                "--traces",
-                "1",
-                "--bootstrap-reps",
-                "500",
-                "--quiet",
-            ]
-        )
-        == 0
-    )
+    argv = [
+        "report",
+        str(lights_run),
+        "-o",
+        str(report),
+        "--traces",
+        "1",
+        "--bootstrap-reps",
+        "500",
+        "--quiet",
+    ]
+    assert main(argv) == 0
     (trace,) = (report / "traces").glob("*.csv")  # the evaluated episode rerun in the env it was driven in
     assert len(trace.read_text().splitlines()) - 1 == document["records"][0]["steps"]
     capsys.readouterr()

@@ -69,6 +69,9 @@ class Trace:
     termination: str
     success: bool
     collision_step: int | None
+    value: np.ndarray  # the learner's expectation before each step: SAC min-Q(s, a), PPO V(s)
+    value_label: str
+    gamma: float  # the learner's discount
     similarities: dict[str, np.ndarray] = field(default_factory=dict)  # by prompt role
     score: np.ndarray | None = None
     normalised: np.ndarray | None = None
@@ -76,9 +79,6 @@ class Trace:
     thresholds: tuple[float, float] | None = None
     score_label: str = "score"
     method_name: str = ""
-    value: np.ndarray | None = None  # the learner's expectation before each step: SAC min-Q(s, a), PPO V(s)
-    value_label: str = ""
-    gamma: float = 1.0
 
     @property
     def return_to_go(self) -> np.ndarray:
@@ -334,9 +334,8 @@ def write_trace_csv(trace: Trace, path: Path) -> Path:
     if trace.target_speed_kmh is not None:
         columns["target_speed_kmh"] = trace.target_speed_kmh
     columns["reward"] = trace.reward
-    if trace.value is not None:
-        columns["value"] = trace.value
-        columns["return_to_go"] = trace.return_to_go
+    columns["value"] = trace.value
+    columns["return_to_go"] = trace.return_to_go
     with open(path, "w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(list(columns))
@@ -377,12 +376,11 @@ def plot_trace(trace: Trace, out: Path) -> Path:
     panels.append(
         ("reward", "final reward", [(f"reward ({trace.method_name})", trace.reward, {"color": "black"})])
     )
-    if trace.value is not None:
-        value: Series = [
-            (f"learner's {trace.value_label}", trace.value, {"color": "tab:brown"}),
-            (f"return paid from here (γ = {trace.gamma:g})", trace.return_to_go, {"color": "black"}),
-        ]
-        panels.append(("value", "return", value))
+    value: Series = [
+        (f"learner's {trace.value_label}", trace.value, {"color": "tab:brown"}),
+        (f"return paid from here (γ = {trace.gamma:g})", trace.return_to_go, {"color": "black"}),
+    ]
+    panels.append(("value", "return", value))
     marks = marked_steps(trace)
     width, left, right = 12.0, 0.07, 0.77
     frame_in = min((right - left) * width / len(marks), 1.9)  # each frame square, at most 1.9 in

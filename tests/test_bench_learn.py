@@ -98,7 +98,7 @@ def test_a_one_minute_budget_trains_validates_and_tests(tmp_path, capsys):
     assert main([*argv, "--run-dir", str(tmp_path), "--no-progress", "--json", *sets]) == 0
     result = json.loads(capsys.readouterr().out)
     (run,) = result["runs"]
-    assert [round(p["minutes"], 1) for p in run["curve"]][:2] == [0.2, 0.4]
+    assert [round(p["minutes"], 1) for p in run["curve"]] == [0.2, 0.4, 0.5]  # and where the budget ended it
     assert run["test"]["episodes"] == 10 and run["tested_checkpoint"] == "best"
     assert set(run["minutes_to_validation_sr"]) == {"0.5", "0.8", "0.9"}
     speed = result["machine_speed"]

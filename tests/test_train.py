@@ -298,11 +298,11 @@ def test_a_time_budget_ends_the_run_and_is_what_the_progress_bar_counts(tmp_path
 
 def test_timed_validation_alone_validates_also_after_resume(tmp_path):
     """`bench learn`'s cadence (train.validate_every=0, validate_every_minutes set) validates in a fresh
-    run and in one continued with --resume --minutes M after its budget is spent, as the refusal advises;
-    the run's config.yaml keeps the new budget."""
+    run and in one continued with --resume --minutes M after its budget is spent, as the refusal advises,
+    each time also the checkpoint the budget ends the run with; the run's config.yaml keeps the new budget."""
     run_dir = tmp_path / "timed"
     sets = [*SMALL_SAC, "algo.net_arch=[32,32]", "train.validate_every=0", "train.validation_routes=1"]
-    sets += ["train.validation_seeds=[0]", "train.validate_every_minutes=0.05", "train.budget_minutes=0.1"]
+    sets += ["train.validation_seeds=[0]", "train.validate_every_minutes=0.07", "train.budget_minutes=0.1"]
     argv = ["train", "--config", "chen_sac", "--steps", "1000000", "--run-dir", str(run_dir), "--no-progress"]
     assert main([*argv, *(arg for item in sets for arg in ("--set", item))]) == 0
 
@@ -311,12 +311,14 @@ def test_timed_validation_alone_validates_also_after_resume(tmp_path):
             return [int(row["step"]) for row in csv.DictReader(handle)]
 
     first = validated_steps()
-    assert first and (run_dir / "best" / "validation.json").is_file()
+    assert len(first) == 2 and (run_dir / "best" / "validation.json").is_file()  # at 0.07 and at the end
+    assert first[-1] + 1 == saved_timesteps(run_dir / "last" / "model.zip")
     resume = ["train", "--run-dir", str(run_dir), "--resume", "--no-progress"]
     assert main(resume) == 2  # the budget is spent
     assert main([*resume, "--minutes", "0.2"]) == 0
     resumed = validated_steps()
     assert resumed[: len(first)] == first and len(resumed) > len(first) and resumed[-1] > first[-1]
+    assert resumed[-1] + 1 == saved_timesteps(run_dir / "last" / "model.zip")
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["budget_minutes"] == 0.2
 
 

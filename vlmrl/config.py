@@ -333,7 +333,7 @@ class TrainConfig(Section):
         None,
         gt=0,
         description="also validate every this many minutes of training (validation excluded; CPU minutes "
-        "when the only budget is budget_cpu_minutes)",
+        "when the only budget is budget_cpu_minutes), and the checkpoint a time budget ends the run with",
     )
     budget_minutes: float | None = Field(
         None, gt=0, description="stop with a checkpoint after this many wall-clock minutes of training"

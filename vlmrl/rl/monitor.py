@@ -105,8 +105,8 @@ class TrainingCallback(BaseCallback):
         validation_due: Callable[[], bool] | None = None,
     ) -> None:
         """`save_checkpoint(step, validate)` writes a checkpoint (every `checkpoint_every` steps, and with
-        `validate` whenever `validation_due()`); the first of `budgets` spent ends the run, and the first
-        budget (not `total_steps`) is what the progress bar counts."""
+        `validate` whenever `validation_due()` and when a budget ends the run); the first of `budgets` spent
+        ends the run, and the first budget (not `total_steps`) is what the progress bar counts."""
         super().__init__()
         self.budgets = budgets
         self.validation_due = validation_due
@@ -162,9 +162,11 @@ class TrainingCallback(BaseCallback):
             self.bar.refresh()
 
     def _on_step(self) -> bool:
+        spent = any(budget.spent() for budget in self.budgets)
         if self.save_checkpoint is not None:
             stored = self.num_timesteps - self.training_env.num_envs  # the step SB3 has stored last
-            timed = self.validation_due is not None and self.validation_due()
+            # a run that validates on a timer also validates the checkpoint its budget ends it with
+            timed = self.validation_due is not None and (self.validation_due() or spent)
             if timed or self.checkpoint_due(stored):
                 self.checkpoint(stored, validate=timed)
         self.tracker.observe(self.locals["infos"], self.locals["dones"])
@@ -183,7 +185,7 @@ class TrainingCallback(BaseCallback):
         if self.num_timesteps >= self.next_log:
             self.next_log += self.log_every
             self.write_log_row()
-        if any(budget.spent() for budget in self.budgets):
+        if spent:
             self.budget_spent = True
         if self.bar is not None and now - self._last_draw >= PROGRESS_INTERVAL_S:
             self._last_draw = now

@@ -200,24 +200,15 @@ class TraceRunner:
         import torch
 
         from vlmrl.core.state import DrivingState, Termination
-        from vlmrl.eval.protocol import episode_seed
-        from vlmrl.metrics import ROUTE_DEVIATION, ROUTE_DEVIATION_M, SUCCESS_RADIUS_M
+        from vlmrl.eval.protocol import episode_seed, eval_env
+        from vlmrl.metrics import ROUTE_DEVIATION, ROUTE_DEVIATION_M
         from vlmrl.rewards import reward_method_from_config
         from vlmrl.rl.checkpoints import check_spaces, checkpoint_actor, load_policy_model
-        from vlmrl.worlds import make_env
 
         config = request.run.config
         method = reward_method_from_config(config)
         model = load_policy_model(request.model_path, config.algo.name)
-        env = make_env(
-            request.map,
-            request.traffic,
-            world=request.world,
-            **request.observation,
-            eval_mode=True,
-            seed=0,
-            success_radius_m=SUCCESS_RADIUS_M,
-        )
+        env = eval_env(request.map, request.traffic, request.world, None, **request.observation)
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # as the evaluation protocol drives
         try:

@@ -130,3 +130,37 @@ def test_the_temperature_can_learn_at_its_own_rate(pair, tmp_path):
     assert abs(shared.log_ent_coef.item() - before) == pytest.approx(3e-3, rel=1e-3)
     shared.save(tmp_path / "model.zip")
     assert SharedEncoderSAC.load(tmp_path / "model.zip", buffer_size=1).ent_coef_learning_rate == 3e-3
+
+
+def test_the_shifted_update_encodes_shifted_bevs_and_keeps_the_setting(pair, tmp_path):
+    """With bev_shift_px the encoder sees each sampled BEV (and next BEV) moved by whole pixels."""
+    _, shared = pair
+    shared.bev_shift_px = 2
+    np.random.seed(11)
+    batch = shared.replay_buffer.sample(16)
+    seen: list[th.Tensor] = []
+    hook = shared.actor.features_extractor.register_forward_pre_hook(
+        lambda _module, args: seen.append(args[0]["bev"].detach().clone())
+    )
+    one_update(shared)  # samples the same rows: the same seed
+    hook.remove()
+    assert len(seen) >= 2
+    for encoded, sampled in zip(
+        seen[:2], (batch.observations["bev"], batch.next_observations["bev"]), strict=True
+    ):
+        originals = sampled.float().numpy() / 255.0
+        moved = 0
+        for image, original in zip(encoded.numpy(), originals, strict=True):
+            padded = np.pad(original, ((0, 0), (2, 2), (2, 2)), mode="edge")
+            size = original.shape[1]
+            shifts = [
+                (dy, dx)
+                for dy in range(5)
+                for dx in range(5)
+                if np.allclose(padded[:, dy : dy + size, dx : dx + size], image)
+            ]
+            assert shifts, "every encoded BEV is a whole-pixel shift of the sampled one"
+            moved += (2, 2) not in shifts
+        assert moved > 0
+    shared.save(tmp_path / "model.zip")
+    assert SharedEncoderSAC.load(tmp_path / "model.zip", buffer_size=1).bev_shift_px == 2

@@ -250,6 +250,14 @@ class SacConfig(Section):
     n_steps: int = Field(
         1, ge=1, le=100, description="n-step returns for the critic's target (1: SAC's one-step TD target)"
     )
+    bev_shift_px: int = Field(
+        0,
+        ge=0,
+        le=8,
+        description="random shift of every sampled BEV by up to this many pixels each way, edges repeated "
+        "(DrQ's augmentation; the ego is drawn in the BEV, so gaps to other cars are kept); 0: none. "
+        "Needs shared_encoder",
+    )
 
     @field_validator("ent_coef")
     @classmethod

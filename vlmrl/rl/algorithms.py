@@ -121,6 +121,8 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
             **common,
         )
         model.ent_coef_learning_rate = sac.ent_coef_learning_rate
+        if sac.bev_shift_px:
+            model.bev_shift_px = sac.bev_shift_px  # type: ignore[attr-defined]  # SharedEncoderSAC's
     else:
         ppo = algo.ppo
         model = LabelledPPO(

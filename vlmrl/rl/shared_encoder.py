@@ -13,6 +13,8 @@ stepped once right after the critic loss (moving only the encoder, the actor's o
 gradient yet) and once after the actor loss (moving only the actor's layers, the encoder's gradient
 having been cleared). The target critic's own copy of the encoder is kept in step by the usual Polyak
 update but not used: the next observations' features come from the online encoder, as in DrQ-v2.
+With `bev_shift_px` the observations and next observations of each batch are randomly shifted first,
+each image by its own offset (DrQ's augmentation, `vlmrl.rl.augment`); acting never is.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from stable_baselines3.sac.policies import LOG_STD_MAX, LOG_STD_MIN, Actor
 from torch.nn import functional as F
 
 from vlmrl.rl.algorithms import LabelledSAC
+from vlmrl.rl.augment import random_shift
 
 
 def action_log_prob_from_features(actor: Actor, features: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -47,6 +50,15 @@ def q_values(q_networks: Sequence[th.nn.Module], features: th.Tensor, actions: t
 class SharedEncoderSAC(LabelledSAC):
     """LabelledSAC whose gradient step encodes each observation once (see the module docstring)."""
 
+    # Random shift of each sampled BEV by up to this many pixels (`algo.sac.bev_shift_px`; 0: none).
+    bev_shift_px: int = 0
+
+    def _augmented(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
+        """A sampled batch with its BEVs randomly shifted (DrQ), the vector inputs as they are."""
+        if not self.bev_shift_px:
+            return observations
+        return observations | {"bev": random_shift(observations["bev"], self.bev_shift_px)}
+
     def _setup_model(self) -> None:
         self.policy_kwargs["share_features_extractor"] = True
         super()._setup_model()
@@ -65,9 +77,9 @@ class SharedEncoderSAC(LabelledSAC):
             discounts = batch.discounts if batch.discounts is not None else self.gamma
             if self.use_sde:
                 self.actor.reset_noise()
-            features = self.actor.extract_features(batch.observations, encoder)
+            features = self.actor.extract_features(self._augmented(batch.observations), encoder)
             with th.no_grad():
-                next_features = self.actor.extract_features(batch.next_observations, encoder)
+                next_features = self.actor.extract_features(self._augmented(batch.next_observations), encoder)
             actions_pi, log_prob = action_log_prob_from_features(self.actor, features.detach())
             log_prob = log_prob.reshape(-1, 1)
 

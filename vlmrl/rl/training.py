@@ -124,6 +124,11 @@ def resolve_config(
     config = load_config(name_or_file, overrides + sets + flags + [f"profile.name={profile}"])
     dumped = config.model_dump()
     config.profile.changes = {key: value for key, value in changes.items() if _lookup(dumped, key) == value}
+    if config.algo.sac.bev_shift_px and not config.algo.sac.shared_encoder:
+        raise UserError(
+            "algo.sac.bev_shift_px needs algo.sac.shared_encoder: true (the shift is that learner's; the cpu "
+            "profile sets it): set it too, or leave the shift at 0"
+        )
     return config
 
 

@@ -15,8 +15,8 @@ from torch.nn import functional as F
 def random_shift(images: th.Tensor, max_shift_px: int) -> th.Tensor:
     """(B, C, H, W) images, each moved by its own offset in [-max_shift_px, max_shift_px] per axis (any dtype).
 
-    Pad by repetition, then one crop per image: about 1 ms for 64 BEVs of 8 x 56 x 56 on one core, where
-    a single gather over the whole batch took ten times as long."""
+    Pad by repetition, then one crop per image: 1-2.5 ms for 64 BEVs of 8 x 56 x 56 on a shared core, where
+    a single gather over the whole batch took about 10 ms."""
     if max_shift_px == 0:
         return images
     n, _, height, width = images.shape

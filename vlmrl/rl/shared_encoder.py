@@ -55,8 +55,6 @@ class SharedEncoderSAC(LabelledSAC):
 
     def _augmented(self, observations: dict[str, th.Tensor]) -> dict[str, th.Tensor]:
         """A sampled batch with its BEVs randomly shifted (DrQ), the vector inputs as they are."""
-        if not self.bev_shift_px:
-            return observations
         return observations | {"bev": random_shift(observations["bev"], self.bev_shift_px)}
 
     def _setup_model(self) -> None:

@@ -431,3 +431,63 @@ def test_replay_buffer_memory_warning_counts_only_what_it_stores(monkeypatch):
         messages = [str(w.message) for w in caught]
         assert not any("apparently enough memory" in m for m in messages), messages
         assert any("lower algo.sac.buffer_size" in m for m in messages) == warned, messages
+
+
+def crash_episodes_step(row: int, n_envs: int = 2):
+    """A vector step where env 0's episodes end every 10th row, in a collision except on rows 49 and 51
+    (a crash 2 rows into its episode), and env 1's every 10th row without one."""
+    obs, next_obs, actions, rewards, _, infos = replay_step(row, n_envs)
+    obs["state"][:, 1] = np.arange(n_envs)
+    crash = row % 10 == 9 and row != 49 or row == 51
+    done = np.array([crash or row == 49, row % 10 == 9], np.float32)
+    infos[0][STATE_INFO_KEY].collided = np.asarray(crash)
+    return obs, next_obs, actions, rewards, done, infos
+
+
+def test_crash_share_draws_that_share_of_each_batch_from_the_windows_before_collisions(tmp_path):
+    n_envs, window = 2, 4
+    buffer = LabelledReplayBuffer(
+        120, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs, crash_share=0.5, crash_window_steps=window
+    )
+    labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=4, capacity=16)
+    buffer.attach(labeller)
+    for row in range(75):  # 1.25 laps of the 60-row ring: the crash at row 9 is evicted
+        buffer.add(*crash_episodes_step(row, n_envs))
+    labeller.flush()
+    crashes = [(9, 0, 0), (19, 0, 10), (29, 0, 20), (39, 0, 30), (51, 0, 50), (59, 0, 52), (69, 0, 60)]
+    assert buffer.crashes == crashes
+    first, end = buffer.labelled_rows()
+    windows = {(row, 0) for row in range(16, 20)} | {(row, 0) for row in range(26, 30)}
+    # the crash at 51 came 2 rows into its episode; 9's window is evicted, 19's is whole (first is 15)
+    windows |= {(row, 0) for row in (36, 37, 38, 39, 50, 51, 56, 57, 58, 59, 66, 67, 68, 69)}
+    drawn: list[set[tuple[int, int]]] = [set(), set()]
+    for _ in range(200):
+        sample = buffer.sample(64)
+        rows = sample.observations["state"][:, 0].numpy().astype(int).tolist()
+        envs = sample.observations["state"][:, 1].numpy().astype(int).tolist()
+        assert min(rows) >= first and max(rows) < end
+        pairs = list(zip(rows, envs, strict=True))
+        drawn[0] |= set(pairs[:32])
+        drawn[1] |= set(pairs[32:])
+    assert drawn[0] == windows  # every row of every window, and nothing else
+    assert len(drawn[1] - windows) > 50  # the other half uniformly over rows and envs
+    buffer.save_to(tmp_path / "rb")
+    restored = LabelledReplayBuffer(
+        120, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs, crash_share=0.5, crash_window_steps=window
+    )
+    restored.load_from(tmp_path / "rb")
+    assert restored.crashes == buffer.crashes == crashes[1:]  # sampling dropped the evicted crash
+    np.testing.assert_array_equal(restored.episode_starts, [70, 70])
+    labeller.close()
+
+
+def test_crash_share_samples_uniformly_until_the_first_crash_is_labelled():
+    buffer = LabelledReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1, crash_share=0.5)
+    labeller = RewardLabeller(create_reward_method("reward_fn5"), batch_size=1, capacity=8)
+    buffer.attach(labeller)
+    for row in range(8):
+        buffer.add(*replay_step(row, 1))
+    labeller.flush()
+    rows = np.concatenate([buffer.sample(64).observations["state"][:, 0].numpy() for _ in range(20)])
+    assert set(rows.astype(int).tolist()) == set(range(8))
+    labeller.close()

@@ -283,8 +283,10 @@ def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_pa
 
 
 def test_a_time_budget_ends_the_run_and_is_what_the_progress_bar_counts(tmp_path, capsys):
-    # n-step returns through the shared-encoder learner on the way: the real trainer, buffer and update
+    # n-step returns and crash windows through the shared-encoder learner on the way: the real trainer,
+    # buffer and update
     sets = [*SMALL_SAC, "algo.sac.learning_starts=20", "algo.sac.n_steps=3", "algo.sac.shared_encoder=true"]
+    sets += ["algo.sac.crash_share=0.25", "algo.sac.crash_window_steps=15"]
     argv = ["train", "--config", "chen_sac", "--steps", "1000000", "--minutes", "0.1"]
     argv += ["--run-dir", str(tmp_path / "run")]
     assert main([*argv, *(arg for item in sets for arg in ("--set", item))]) == 0
@@ -293,6 +295,8 @@ def test_a_time_budget_ends_the_run_and_is_what_the_progress_bar_counts(tmp_path
     trainer = json.loads((tmp_path / "run" / "last" / "trainer.json").read_text())
     assert 0.1 <= trainer["clock"]["minutes"] < 0.5
     assert saved_timesteps(tmp_path / "run" / "last" / "model.zip") > 40  # updates began at step 36
+    kwargs = load_from_zip_file(tmp_path / "run" / "last" / "model.zip")[0]["replay_buffer_kwargs"]
+    assert (kwargs["crash_share"], kwargs["crash_window_steps"]) == (0.25, 15)  # and so has a resumed run
     assert yaml.safe_load((tmp_path / "run" / "config.yaml").read_text())["train"]["budget_minutes"] == 0.1
 
 

@@ -258,6 +258,19 @@ class SacConfig(Section):
         "(DrQ's augmentation; the ego is drawn in the BEV, so gaps to other cars are kept); 0: none. "
         "Needs shared_encoder",
     )
+    crash_share: float = Field(
+        0.0,
+        ge=0,
+        le=0.5,
+        description="share of each batch drawn from the last crash_window_steps steps of training episodes "
+        "that ended in a collision, the rest uniformly (0: uniform sampling only)",
+    )
+    crash_window_steps: int = Field(
+        30,
+        ge=1,
+        le=300,
+        description="env steps before (and including) a collision that crash_share draws from",
+    )
 
     @field_validator("ent_coef")
     @classmethod

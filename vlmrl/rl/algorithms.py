@@ -113,7 +113,12 @@ def build_model(config: ExperimentConfig, env: VecEnv, device: str) -> LabelledS
             train_freq=(sac.train_freq, "step"),
             gradient_steps=sac.gradient_steps,
             replay_buffer_class=LabelledReplayBuffer,
-            replay_buffer_kwargs={"n_steps": sac.n_steps, "gamma": algo.gamma},
+            replay_buffer_kwargs={
+                "n_steps": sac.n_steps,
+                "gamma": algo.gamma,
+                "crash_share": sac.crash_share,
+                "crash_window_steps": sac.crash_window_steps,
+            },
             ent_coef=sac.ent_coef,
             target_entropy=sac.target_entropy,
             use_sde=sac.use_sde,

@@ -48,14 +48,32 @@ class LabelledReplayBuffer(DictReplayBuffer):
     the terminal observation) and for the newest row. Only those are kept, as `breaks`.
     """
 
-    def __init__(self, *args: Any, n_steps: int = 1, gamma: float = 0.99, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        *args: Any,
+        n_steps: int = 1,
+        gamma: float = 0.99,
+        crash_share: float = 0.0,
+        crash_window_steps: int = 30,
+        **kwargs: Any,
+    ) -> None:
         if n_steps < 1:
             raise ValueError(f"n_steps must be at least 1, got {n_steps}")
+        if not 0 <= crash_share <= 1 or crash_window_steps < 1:
+            raise ValueError(
+                f"crash_share must be in [0, 1] and crash_window_steps >= 1, got {crash_share}, "
+                f"{crash_window_steps}"
+            )
         with warnings.catch_warnings():  # SB3's estimate counts the next observations this buffer drops
             warnings.filterwarnings("ignore", message=SB3_MEMORY_WARNING)
             super().__init__(*args, **kwargs)
         self.n_steps = n_steps
         self.gamma = gamma
+        self.crash_share = crash_share
+        self.crash_window_steps = crash_window_steps
+        # (row, env, first row of its episode) of each collision that ended an episode, oldest first
+        self.crashes: list[tuple[int, int, int]] = []
+        self.episode_starts = np.zeros(self.n_envs, np.int64)  # first row of each env's current episode
         self.rows_added = 0
         self.transitions_labelled = 0
         self.labeller: RewardLabeller | None = None
@@ -124,7 +142,14 @@ class LabelledReplayBuffer(DictReplayBuffer):
         self.full = self.full or self.pos == 0
         self.rows_added += 1
         state, frames = pop_labelling_inputs(infos)
+        self._track_episodes(row, np.asarray(done, bool).reshape(-1), np.asarray(state.collided, bool))
         self.labeller.submit(row * self.n_envs + np.arange(self.n_envs), state, frames)
+
+    def _track_episodes(self, row: int, done: np.ndarray, collided: np.ndarray) -> None:
+        """Record the crashes that `row` ends and where each env's next episode starts."""
+        for env in np.flatnonzero(done & collided).tolist():
+            self.crashes.append((row, env, int(self.episode_starts[env])))
+        self.episode_starts[done] = row + 1
 
     def _settle_breaks(self, pos: int, successor: dict[str, np.ndarray]) -> None:
         """Drop the breaks of the row at `pos` that the observations now stored after it reproduce."""
@@ -160,13 +185,34 @@ class LabelledReplayBuffer(DictReplayBuffer):
             self.labeller.wait_for((first + 1) * self.n_envs)
             first, end = self.labelled_rows()
         rows = np.random.randint(first, end, size=batch_size)
+        envs = np.random.randint(0, self.n_envs, size=batch_size)
+        if self.crash_share:
+            self._draw_crash_windows(rows, envs, first, end)
         if self.n_steps == 1:
-            return self._get_samples(rows % self.buffer_size, env=env)
-        return self._n_step_samples(rows, end, env)
+            return self._get_samples(rows % self.buffer_size, envs, env=env)
+        return self._n_step_samples(rows, envs, end, env)
 
-    def _get_samples(self, batch_inds: np.ndarray, env: Any = None) -> DictReplayBufferSamples:  # type: ignore[override]
-        """SB3's one-step samples, next observations from `next_observations_at`."""
-        envs = np.random.randint(0, high=self.n_envs, size=(len(batch_inds),))
+    def _draw_crash_windows(self, rows: np.ndarray, envs: np.ndarray, first: int, end: int) -> None:
+        """Overwrite the first `crash_share` of (rows, envs) with rows from the windows before labelled
+        crashes still in the ring (none where there are none yet)."""
+        while self.crashes and self.crashes[0][0] < first:
+            self.crashes.pop(0)
+        labelled = [crash for crash in self.crashes if crash[0] < end]
+        n = int(round(self.crash_share * len(rows)))
+        if not labelled or not n:
+            return
+        crash_rows, crash_envs, starts = np.array(labelled, np.int64)[
+            np.random.randint(len(labelled), size=n)
+        ].T
+        window = np.minimum(self.crash_window_steps, crash_rows - np.maximum(starts, first) + 1)
+        rows[:n] = crash_rows - np.random.randint(0, window)
+        envs[:n] = crash_envs
+
+    def _get_samples(
+        self, batch_inds: np.ndarray, envs: np.ndarray, env: Any = None
+    ) -> DictReplayBufferSamples:  # type: ignore[override]
+        """SB3's one-step samples of the rows at `batch_inds` for envs `envs`, next observations from
+        `next_observations_at`."""
         obs = self._normalize_obs({k: v[batch_inds, envs] for k, v in self.observations.items()}, env)
         next_obs = self._normalize_obs(self.next_observations_at(batch_inds, envs), env)
         done = self.dones[batch_inds, envs] * (1 - self.timeouts[batch_inds, envs])
@@ -178,14 +224,16 @@ class LabelledReplayBuffer(DictReplayBuffer):
             rewards=self.to_torch(self._normalize_reward(self.rewards[batch_inds, envs].reshape(-1, 1), env)),
         )
 
-    def _n_step_samples(self, rows: np.ndarray, end: int, env: Any) -> DictReplayBufferSamples:
-        """Transitions from `rows` (global numbers) with n-step returns, as SB3's NStepReplayBuffer does.
+    def _n_step_samples(
+        self, rows: np.ndarray, envs: np.ndarray, end: int, env: Any
+    ) -> DictReplayBufferSamples:
+        """Transitions from `rows` (global numbers) of `envs` with n-step returns, as SB3's NStepReplayBuffer
+        does.
 
         Each return sums gamma**k r_{t+k} up to n steps, stopping after the step that ended its episode
         (terminated or truncated) or at the last labelled row; `discounts` is gamma**(steps summed), the
         bootstrap from the next observation of the last step summed.
         """
-        envs = np.random.randint(0, self.n_envs, size=len(rows))
         offsets = np.arange(self.n_steps)
         seq_rows = rows[:, None] + offsets
         seq_pos, seq_envs = seq_rows % self.buffer_size, envs[:, None]
@@ -235,6 +283,8 @@ class LabelledReplayBuffer(DictReplayBuffer):
             "rows_used": used,
             "arrays": list(files),
             "rows": {name: len(array) for name, array in files.items()},
+            "crashes": self.crashes,
+            "episode_starts": self.episode_starts.tolist(),
         }
         (directory / "buffer.json").write_text(json.dumps(meta))
 
@@ -264,6 +314,9 @@ class LabelledReplayBuffer(DictReplayBuffer):
             used = len(saved)
         self.pos, self.full, self.rows_added = pos, full, rows_added
         self.transitions_labelled = self.rows_added * self.n_envs
+        # buffers saved before crashes were recorded: none known, episodes taken to start at the resume
+        self.crashes = [(int(r), int(e), int(s)) for r, e, s in meta.get("crashes", [])]
+        self.episode_starts[:] = meta.get("episode_starts", rows_added)
         self.breaks.clear()
         if used:
             self._load_breaks(directory, names, used)

@@ -3,7 +3,8 @@
 The trace (tests/data/determinism.npz) was recorded before the architecture renovation; any refactor that
 changes what the simulator, the env or the rewards compute shows up here as a mismatch. The VLM's scores
 (and the VLM-RL reward) depend on the encoder's precision, bf16 on CPUs with native bf16 and fp32 elsewhere,
-so they are kept once per precision (`KEY@bf16`, `KEY@fp32`). Re-record only for an intended change of
+so they are kept once per precision (`KEY@bf16`, `KEY@fp32`) and compared within VLM_ATOL: the encoder's
+kernels differ by CPU (AVX2, AVX-512, AMX), and so do its last bits. Re-record only for an intended change of
 behaviour: `python tests/test_determinism.py --record` (it replaces this machine's precision's VLM arrays
 and keeps the other's).
 """
@@ -20,6 +21,10 @@ import pytest
 GOLDEN = Path(__file__).parent / "data" / "determinism.npz"
 SHARED_TOWN02 = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "carla" / "Town02.xodr"
 STEPS = 300
+THETA_MIN, THETA_MAX = -0.25, 0.1  # the VLM-RL reward's window on the score
+# The VLM score's tolerance per precision. Measured on an AMD EPYC (AVX-512 BF16) against the golden's
+# machine: 1.3e-7 in fp32, 5.5e-4 in bf16 (under one bf16 step of 2^-10 at the scores' 0.24).
+VLM_ATOL = {"fp32": 1e-6, "bf16": 2e-3}
 CASES = [(town, policy) for town in ("grid_small", "Town02") for policy in ("autopilot", "random")]
 
 
@@ -42,7 +47,7 @@ def record(town: str, policy: str) -> dict[str, np.ndarray]:
     env.action_space.seed(7)
     pilot = Autopilot()
     encoder = load_encoder("vlmrl-sandbox", device="cpu")
-    vlm_rl = create_reward_method("vlm_rl", {"theta_min": -0.25, "theta_max": 0.1})
+    vlm_rl = create_reward_method("vlm_rl", {"theta_min": THETA_MIN, "theta_max": THETA_MAX})
     chen = create_reward_method("chen")
     obs, info = env.reset()
     ego, actors, digests, vectors, frames, states, ends = [], [], [], [], [], [], []
@@ -81,6 +86,15 @@ def record(town: str, policy: str) -> dict[str, np.ndarray]:
     }
 
 
+def _atol(key: str) -> float:
+    """1e-9 for the simulator's arrays; the VLM score within its precision's tolerance, and the VLM-RL
+    reward within 1 / (THETA_MAX - THETA_MIN) times that (its slope in the score at most, with rho 1)."""
+    name, _, precision = key.partition("@")
+    if not precision:
+        return 1e-9
+    return VLM_ATOL[precision] / (THETA_MAX - THETA_MIN if name == "vlm_rl_reward" else 1.0)
+
+
 @pytest.fixture(scope="module")
 def golden() -> dict[str, np.ndarray]:
     return dict(np.load(GOLDEN))
@@ -94,7 +108,9 @@ def test_same_seed_same_episodes_and_rewards(golden, town: str, policy: str) -> 
     for key, value in trace.items():
         expected = golden[f"{town}/{policy}/{key}"]
         if value.dtype.kind in "fc":
-            np.testing.assert_allclose(value, expected, rtol=0, atol=1e-9, err_msg=f"{town}/{policy}/{key}")
+            np.testing.assert_allclose(
+                value, expected, rtol=0, atol=_atol(key), err_msg=f"{town}/{policy}/{key}"
+            )
         else:
             np.testing.assert_array_equal(value, expected, err_msg=f"{town}/{policy}/{key}")
 

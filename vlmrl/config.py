@@ -130,6 +130,30 @@ class EnvConfig(Section):
         "steps) instead of whole pixels (0.625 m steps: gaps to a car ahead up to 0.45 m apart draw the "
         "same mask); the policy's observation, so evaluation always uses the run's",
     )
+    training_scenario: NonBlank | None = Field(
+        None,
+        description="a scenario preset (`vlmrl eval --scenarios`' names, e.g. queue_ahead) that a share of "
+        "the training episodes run, in env.traffic; the embedded simulator only",
+    )
+    training_scenario_share: float = Field(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="the share of training episodes (drawn at each reset) that run env.training_scenario; "
+        "validation and evaluation never do",
+    )
+
+    @model_validator(mode="after")
+    def _training_scenario_has_a_share(self) -> EnvConfig:
+        """A training scenario is named together with a share above 0, and only on the embedded simulator."""
+        if (self.training_scenario is None) != (self.training_scenario_share == 0.0):
+            raise ValueError(
+                "env.training_scenario and env.training_scenario_share go together: name a preset and give "
+                "a share above 0, or neither"
+            )
+        if self.training_scenario is not None and self.world != "sim":
+            raise ValueError("env.training_scenario runs on the embedded simulator only (env.world: sim)")
+        return self
 
 
 class CarlaConfig(Section):

@@ -52,23 +52,40 @@ class ActionRepeat(gym.Wrapper):
 
 
 def build_env(config: ExperimentConfig, seed: int, with_frames: bool, rank: int = 0) -> gym.Env:
-    """One training env for the config's world, map and traffic; on CARLA, env `rank` uses its own server
-    port (`carla.port + rank * carla.port_stride`, or `carla.ports[rank]`) and Traffic Manager port."""
-    world_kwargs = {"carla": config.carla, "rank": rank} if config.env.world == "carla" else None
-    env = gym.make(
-        "vlmrl/Driving-v0",
-        map=config.env.map,
-        traffic=config.env.traffic,
-        world=config.env.world,
-        traffic_lights=config.env.traffic_lights,
-        pedestrians=config.env.pedestrians,
-        stall_time_s=config.env.stall_time_s,
-        stall_truncates=config.env.stall_truncates,
-        bev_coverage=config.env.bev_coverage,
+    """One training env for the config's world, map and traffic (a ScenarioEnv running env.training_scenario
+    in its share of the episodes, if one is named); on CARLA, env `rank` uses its own server port
+    (`carla.port + rank * carla.port_stride`, or `carla.ports[rank]`) and Traffic Manager port."""
+    env_config = config.env
+    common = dict(
+        traffic=env_config.traffic,
+        traffic_lights=env_config.traffic_lights,
+        pedestrians=env_config.pedestrians,
+        stall_time_s=env_config.stall_time_s,
+        stall_truncates=env_config.stall_truncates,
+        bev_coverage=env_config.bev_coverage,
         seed=seed,
-        world_kwargs=world_kwargs,
-        disable_env_checker=True,
     )
+    env: gym.Env
+    if env_config.training_scenario is not None:
+        from vlmrl.scenarios.registry import make_scenario_env
+
+        env = make_scenario_env(
+            env_config.training_scenario,
+            env_config.map,
+            share=env_config.training_scenario_share,
+            eval_mode=False,
+            **common,
+        )
+    else:
+        world_kwargs = {"carla": config.carla, "rank": rank} if env_config.world == "carla" else None
+        env = gym.make(
+            "vlmrl/Driving-v0",
+            map=env_config.map,
+            world=env_config.world,
+            world_kwargs=world_kwargs,
+            disable_env_checker=True,
+            **common,
+        )
     if config.algo.action_repeat > 1:
         env = ActionRepeat(env, config.algo.action_repeat)
     return LabellingInputs(env, with_frames)

@@ -172,7 +172,11 @@ def check_runnable(config: ExperimentConfig):
     check_world(
         config.env.world, config.carla, config.train.n_envs, validation=config.train.validate_every > 0
     )
-    load_map(config.env.map)
+    graph = load_map(config.env.map)
+    if config.env.training_scenario is not None:
+        from vlmrl.scenarios.registry import get_scenario
+
+        get_scenario(config.env.training_scenario).spots(graph)  # UserError: unknown, or the map has no spot
     encoder = None
     if method.needs_vlm:
         from vlmrl.vlm import load_encoder

@@ -4,6 +4,9 @@ Each episode drives the route through one of the preset's spots (`options={"spot
 from the env's seeded generator), with the preset's script run after every step; the episode ends as
 an evaluation episode does (route end, collision, stall). At the end, `info["scenario"]` holds the
 script's outcome (was the actor released, did the event happen).
+
+For training (`env.training_scenario`), `eval_mode=False` and a `share` below 1: at each reset the env's
+generator decides whether the episode runs the preset or is an ordinary training episode.
 """
 
 from __future__ import annotations
@@ -21,14 +24,26 @@ MIN_TIMING_SPEED_MS = 3.0  # scripts time a slower ego as if it drove this fast 
 
 
 class ScenarioEnv(DrivingEnv):
-    """An eval-mode DrivingEnv on a SimWorld running one scenario preset."""
+    """A DrivingEnv on a SimWorld running one scenario preset in `share` of its episodes (all by default)."""
 
-    def __init__(self, world: SimWorld, scenario: Scenario, **kwargs: Any) -> None:
-        super().__init__(world, eval_mode=True, **kwargs)
+    def __init__(
+        self,
+        world: SimWorld,
+        scenario: Scenario,
+        *,
+        share: float = 1.0,
+        eval_mode: bool = True,
+        **kwargs: Any,
+    ) -> None:
+        if not 0.0 < share <= 1.0:
+            raise UserError(f"a scenario's share of episodes must be in (0, 1], got {share}")
+        super().__init__(world, eval_mode=eval_mode, **kwargs)
         self.sim = world
         self.scenario = scenario
+        self.share = share
         self.spots = scenario.spots(world.graph)
         self.spot_index = 0
+        self._scripted = True
         self._script: Script | None = None
 
     @property
@@ -37,7 +52,11 @@ class ScenarioEnv(DrivingEnv):
         return self.spots[self.spot_index]
 
     def _first_route(self, options: dict) -> tuple[int, int]:
-        """The route of the chosen spot: options["spot"], else one drawn from the env's generator."""
+        """The route of the chosen spot: options["spot"], else one drawn from the env's generator; an
+        ordinary episode's route in the other (1 - share) of the episodes."""
+        self._scripted = self.share == 1.0 or "spot" in options or self.np_random.random() < self.share
+        if not self._scripted:
+            return super()._first_route(options)
         if "route" in options or "route_index" in options:
             raise UserError(
                 f"scenario {self.scenario.name!r} drives its own routes: pick one with options['spot']"
@@ -54,24 +73,29 @@ class ScenarioEnv(DrivingEnv):
         return self.spot.start, self.spot.goal
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """An episode at a spot: the env's reset, then the preset's script starts."""
+        """An episode at a spot: the env's reset, then the preset's script starts (not in an ordinary one)."""
         obs, info = super().reset(seed=seed, options=options)
-        self._script = self.scenario.start(self, self.spot)
+        self._script = self.scenario.start(self, self.spot) if self._scripted else None
         return obs, info
 
+    @property
+    def scripted(self) -> bool:
+        """Whether the current episode runs the preset (always, unless share is below 1)."""
+        return self._script is not None
+
     def step(self, action):
-        """The env's step, then the script's; the outcome in info["scenario"] once the episode ends."""
+        """The env's step, then the script's; the outcome in info["scenario"] once a scripted episode ends."""
         obs, reward, terminated, truncated, info = super().step(action)
-        assert self._script is not None  # reset() started it
-        self._script.update(self)
-        if terminated or truncated:
-            info["scenario"] = self.outcome()
+        if self._script is not None:
+            self._script.update(self)
+            if terminated or truncated:
+                info["scenario"] = self.outcome()
         return obs, reward, terminated, truncated, info
 
     def outcome(self) -> dict[str, Any]:
         """The current episode's scenario name, spot and script outcome (JSON-ready)."""
         if self._script is None:
-            raise RuntimeError("call reset() before reading the scenario's outcome")
+            raise RuntimeError("no scenario episode is running: call reset() (and check `scripted`) first")
         return {"scenario": self.scenario.name, "spot": self.spot_index, **self._script.outcome()}
 
     @property

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import pytest
 
 from vlmrl.config import load_config
+from vlmrl.core.errors import UserError
 from vlmrl.core.state import Termination
+from vlmrl.envs.autopilot import Autopilot
 from vlmrl.rewards.factors import failed
 from vlmrl.rl.envs import build_env
 
@@ -56,3 +61,87 @@ def test_action_repeat_holds_each_action_for_its_world_steps_and_stops_at_the_ep
     assert frames == [4, 8, 12, 15]
     assert world.state.termination == Termination.STALLED
     env.close()
+
+
+def scenario_config(*overrides: str):
+    return load_config(None, ["env.traffic=empty", "env.training_scenario=queue_ahead", *overrides])
+
+
+def test_a_share_of_training_episodes_run_the_training_scenario_with_its_standing_car_on_the_route():
+    """env.training_scenario_share 0.5: about half the resets (seeded) place queue_ahead's standing car on
+    the route's lane; the others are ordinary training episodes on a random route, with no car added."""
+    env = build_env(scenario_config("env.training_scenario_share=0.5"), seed=0, with_frames=False)
+    world = env.unwrapped
+    scripted = []
+    for episode in range(40):
+        env.reset(seed=100 + episode)
+        env.step([0.0, 0.0])
+        snap = world.snapshot
+        scripted.append(world.scripted)
+        if world.scripted:
+            assert not world.eval_mode and len(snap.actor_ids) == 1
+            assert world.route_pair == (world.spot.start, world.spot.goal)
+            assert float(snap.actor_speed_ms[0]) == 0.0  # it stands
+        else:
+            assert len(snap.actor_ids) == 0
+    assert 10 <= sum(scripted) <= 30
+    env.close()
+
+
+def test_a_scripted_training_episode_goes_on_past_the_scenarios_route_as_training_episodes_do():
+    """The scenario's route ends, and the training episode chains the next one (evaluation would end it)."""
+    env = build_env(scenario_config("env.training_scenario_share=1.0"), seed=0, with_frames=False)
+    world = env.unwrapped
+    env.reset(seed=0)
+    pilot = Autopilot()
+    first_route = world.route_pair
+    for _ in range(3000):
+        _, _, terminated, truncated, info = env.step(pilot(world))
+        assert not (terminated or truncated), info
+        if world.route_pair[0] is None:  # a route chained from where the ego is
+            break
+    assert first_route == (world.spot.start, world.spot.goal) and world.route_pair[0] is None
+    assert world.scripted  # the script stays (its car drove on) until the episode ends
+    env.close()
+
+
+@pytest.mark.parametrize(
+    "overrides, message",
+    [
+        (["env.training_scenario=queue_ahead"], "go together"),
+        (["env.training_scenario_share=0.3"], "go together"),
+        (["env.training_scenario=queue_ahead", "env.training_scenario_share=1.5"], "less than or equal to 1"),
+        (
+            ["env.world=carla", "env.training_scenario=queue_ahead", "env.training_scenario_share=0.3"],
+            "embedded simulator only",
+        ),
+    ],
+)
+def test_a_training_scenario_needs_a_share_and_the_embedded_simulator(overrides, message):
+    with pytest.raises(UserError, match=message):
+        load_config(None, overrides)
+
+
+def test_an_unknown_training_scenario_is_refused_before_the_run_starts(tmp_path):
+    run_dir = tmp_path / "run"
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "vlmrl",
+            "train",
+            "--steps",
+            "10",
+            "--run-dir",
+            str(run_dir),
+            "--no-progress",
+            "--set",
+            "env.training_scenario=no_such_preset",
+            "--set",
+            "env.training_scenario_share=0.2",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert result.returncode == 2 and "unknown scenario 'no_such_preset'" in result.stderr, result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not run_dir.exists()

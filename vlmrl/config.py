@@ -143,18 +143,6 @@ class EnvConfig(Section):
         "validation and evaluation never do",
     )
 
-    @model_validator(mode="after")
-    def _training_scenario_has_a_share(self) -> EnvConfig:
-        """A training scenario is named together with a share above 0, and only on the embedded simulator."""
-        if (self.training_scenario is None) != (self.training_scenario_share == 0.0):
-            raise ValueError(
-                "env.training_scenario and env.training_scenario_share go together: name a preset and give "
-                "a share above 0, or neither"
-            )
-        if self.training_scenario is not None and self.world != "sim":
-            raise ValueError("env.training_scenario runs on the embedded simulator only (env.world: sim)")
-        return self
-
 
 class CarlaConfig(Section):
     """A CARLA server (`env.world: carla`, and `vlmrl doctor`): where it listens, how it is started, what it runs.
@@ -430,6 +418,19 @@ class ExperimentConfig(Section):
                     f"(algo.sac.buffer_size {self.algo.sac.buffer_size} over train.n_envs {n_envs}): "
                     "lower the queue or raise algo.sac.buffer_size"
                 )
+        return self
+
+    @model_validator(mode="after")
+    def _training_scenario_has_a_share(self) -> ExperimentConfig:
+        """A training scenario is named together with a share above 0, and only on the embedded simulator."""
+        env = self.env
+        if (env.training_scenario is None) != (env.training_scenario_share == 0.0):
+            raise ValueError(
+                "env.training_scenario and env.training_scenario_share go together: name a preset and give "
+                "a share above 0, or neither"
+            )
+        if env.training_scenario is not None and env.world != "sim":
+            raise ValueError("env.training_scenario runs on the embedded simulator only (env.world: sim)")
         return self
 
 

@@ -454,8 +454,8 @@ def test_crash_share_draws_that_share_of_each_batch_from_the_windows_before_coll
     for row in range(75):  # 1.25 laps of the 60-row ring: the crash at row 9 is evicted
         buffer.add(*crash_episodes_step(row, n_envs))
     labeller.flush()
-    crashes = [(9, 0, 0), (19, 0, 10), (29, 0, 20), (39, 0, 30), (51, 0, 50), (59, 0, 52), (69, 0, 60)]
-    assert buffer.crashes == crashes
+    crashes = [(19, 0, 10), (29, 0, 20), (39, 0, 30), (51, 0, 50), (59, 0, 52), (69, 0, 60)]
+    assert buffer.crashes == crashes  # the one at row 9 left with its row (first is 15)
     first, end = buffer.labelled_rows()
     windows = {(row, 0) for row in range(16, 20)} | {(row, 0) for row in range(26, 30)}
     # the crash at 51 came 2 rows into its episode; 9's window is evicted, 19's is whole (first is 15)
@@ -476,7 +476,7 @@ def test_crash_share_draws_that_share_of_each_batch_from_the_windows_before_coll
         120, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs, crash_share=0.5, crash_window_steps=window
     )
     restored.load_from(tmp_path / "rb")
-    assert restored.crashes == buffer.crashes == crashes[1:]  # sampling dropped the evicted crash
+    assert restored.crashes == buffer.crashes == crashes
     np.testing.assert_array_equal(restored.episode_starts, [70, 70])
     labeller.close()
 

@@ -146,9 +146,13 @@ class LabelledReplayBuffer(DictReplayBuffer):
         self.labeller.submit(row * self.n_envs + np.arange(self.n_envs), state, frames)
 
     def _track_episodes(self, row: int, done: np.ndarray, collided: np.ndarray) -> None:
-        """Record the crashes that `row` ends and where each env's next episode starts."""
+        """Record the crashes that `row` ends (dropping those the ring has overwritten) and where each env's
+        next episode starts."""
         for env in np.flatnonzero(done & collided).tolist():
             self.crashes.append((row, env, int(self.episode_starts[env])))
+        first = self.labelled_rows()[0]
+        while self.crashes and self.crashes[0][0] < first:
+            self.crashes.pop(0)
         self.episode_starts[done] = row + 1
 
     def _settle_breaks(self, pos: int, successor: dict[str, np.ndarray]) -> None:
@@ -195,8 +199,6 @@ class LabelledReplayBuffer(DictReplayBuffer):
     def _draw_crash_windows(self, rows: np.ndarray, envs: np.ndarray, first: int, end: int) -> None:
         """Overwrite the first `crash_share` of (rows, envs) with rows from the windows before labelled
         crashes still in the ring (none where there are none yet)."""
-        while self.crashes and self.crashes[0][0] < first:
-            self.crashes.pop(0)
         labelled = [crash for crash in self.crashes if crash[0] < end]
         n = int(round(self.crash_share * len(rows)))
         if not labelled or not n:

@@ -91,3 +91,22 @@ def test_tracker_keeps_the_last_window_and_round_trips_its_state():
     restored.load_state_dict(json.loads(json.dumps(tracker.state_dict())))  # as trainer.json stores it
     assert restored.episodes == 7
     np.testing.assert_equal(restored.metrics(), tracker.metrics())  # NaN-aware
+
+
+def test_tracker_counts_the_training_scenarios_episodes_and_their_collisions_in_its_window():
+    """Episodes whose last info holds "scenario" ran the training scenario: their share of the window and
+    their collision rate, kept through a save and restore (a state saved before this: none ran one)."""
+    tracker = EpisodeTracker(n_envs=1, window=4, scenario=True)
+    assert math.isnan(tracker.scenario_metrics()["share"])
+    for scripted, crashed in [(True, False), (True, True), (False, True), (False, False), (True, True)]:
+        info = {"state": step(10.0, 1.0, 0.0, collision_speed=5.0 if crashed else None)}
+        if scripted:
+            info["scenario"] = {"scenario": "queue_ahead"}
+        tracker.observe([info], np.array([True]))
+    assert tracker.scenario_metrics() == {"share": 0.5, "CR": 1.0}  # the first episode left the window
+    restored = EpisodeTracker(n_envs=1, window=4, scenario=True)
+    restored.load_state_dict(json.loads(json.dumps(tracker.state_dict())))
+    assert restored.scenario_metrics() == {"share": 0.5, "CR": 1.0}
+    old = {key: value for key, value in tracker.state_dict().items() if key != "recent_scripted"}
+    restored.load_state_dict(old)
+    assert restored.scenario_metrics()["share"] == 0.0 and math.isnan(restored.scenario_metrics()["CR"])

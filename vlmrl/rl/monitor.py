@@ -49,11 +49,15 @@ RATE_WINDOW_S = 30.0  # env steps/s shown and logged is over about this much wal
 
 
 class EpisodeTracker:
-    """Finished episodes of every env, the last `window` of them kept for the metrics."""
+    """Finished episodes of every env, the last `window` of them kept for the metrics, and of those which
+    ran a training scenario (env.training_scenario: its env's info at the end holds "scenario")."""
 
-    def __init__(self, n_envs: int, window: int = 100) -> None:
+    def __init__(self, n_envs: int, window: int = 100, scenario: bool = False) -> None:
+        """`scenario`: the run has a training scenario, so its logs carry scenario_metrics()."""
+        self.scenario = scenario
         self.accumulators = [EpisodeAccumulator() for _ in range(n_envs)]
         self.recent: deque[EpisodeRecord] = deque(maxlen=window)
+        self.recent_scripted: deque[bool] = deque(maxlen=window)  # parallel to recent
         self.episodes = 0
 
     def observe(self, infos: list[dict[str, Any]], dones: np.ndarray) -> list[EpisodeRecord]:
@@ -63,6 +67,7 @@ class EpisodeTracker:
             record = accumulator.step(info[STATE_INFO_KEY], bool(done), info.get("collision_manner"))
             if record is not None:
                 finished.append(record)
+                self.recent_scripted.append("scenario" in info)
         self.recent.extend(finished)
         self.episodes += len(finished)
         return finished
@@ -71,19 +76,32 @@ class EpisodeTracker:
         """The paper's training metrics over the last `window` episodes."""
         return summarize(list(self.recent))
 
+    def scenario_metrics(self) -> dict[str, float]:
+        """Over the last `window` episodes: the share that ran the training scenario, and their collision
+        rate (NaN while none has)."""
+        scripted = [r for r, s in zip(self.recent, self.recent_scripted, strict=True) if s]
+        return {
+            "share": len(scripted) / len(self.recent) if self.recent else math.nan,
+            "CR": sum(r.collided for r in scripted) / len(scripted) if scripted else math.nan,
+        }
+
     def state_dict(self) -> dict[str, Any]:
         """Counters and recent episodes, for `last/trainer.json` (resume)."""
         return {
             "episodes": self.episodes,
             "recent": [r.to_dict() for r in self.recent],
+            "recent_scripted": list(self.recent_scripted),
             "accumulators": [a.state_dict() for a in self.accumulators],
         }
 
     def load_state_dict(self, saved: dict[str, Any]) -> None:
-        """Restore counters and the window; episodes cut by the checkpoint start afresh."""
+        """Restore counters and the window (saved before scenarios were tracked: none ran one); episodes cut
+        by the checkpoint start afresh."""
         self.episodes = int(saved["episodes"])
         self.recent.clear()
         self.recent.extend(EpisodeRecord(**r) for r in saved["recent"])
+        self.recent_scripted.clear()
+        self.recent_scripted.extend(bool(s) for s in saved.get("recent_scripted", [False] * len(self.recent)))
         for accumulator, state in zip(self.accumulators, saved["accumulators"], strict=False):
             accumulator.load_state_dict(state)
 
@@ -311,6 +329,9 @@ class TrainingCallback(BaseCallback):
             record(f"ended_by/{reason}", share)
         for manner, share in manner_shares(recent).items():
             record(f"collided_by/{manner}", share)
+        if self.tracker.scenario:
+            for key, value in self.tracker.scenario_metrics().items():
+                record(f"scenario/{key}", value)
         stats = self.labeller.stats()
         elapsed = max(time.perf_counter() - self.start_time, 1e-9)
         record("labeller/lag_steps", self.lag_steps())

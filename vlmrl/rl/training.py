@@ -387,7 +387,9 @@ class Trainer:
             capacity=train.labeller_queue,
             torch_threads=train.labeller_threads,
         )
-        tracker = EpisodeTracker(train.n_envs, train.metrics_window)
+        tracker = EpisodeTracker(
+            train.n_envs, train.metrics_window, scenario=config.env.training_scenario is not None
+        )
         if self.resume is None:
             model = build_model(config, env, device)
             clock = TrainingClock()

@@ -7,8 +7,10 @@ import pytest
 import torch as th
 from stable_baselines3 import SAC
 
+from vlmrl.rl.algorithms import policy_kwargs
 from vlmrl.rl.extractor import BevStateExtractor
 from vlmrl.rl.shared_encoder import SharedEncoderSAC
+from vlmrl.rl.training import resolve_config
 from vlmrl.worlds import make_env
 
 KWARGS = {
@@ -24,23 +26,27 @@ def env():
     return make_env("grid_small", "regular", seed=3)
 
 
-@pytest.fixture
-def pair():
+def make_pair(policy_kwargs: dict) -> tuple[SAC, SharedEncoderSAC]:
     """SB3's SAC with a filled buffer, and a SharedEncoderSAC holding the same weights and buffer.
 
     SB3's actor and target critic get the critic's encoder weights, so that both learners start from
     the same function (the shared learner has one encoder)."""
-    sb3 = SAC("MultiInputPolicy", env(), policy_kwargs=KWARGS, **SETTINGS)
+    sb3 = SAC("MultiInputPolicy", env(), policy_kwargs=dict(policy_kwargs), **SETTINGS)
     sb3.learn(200)  # fills the buffer: no update before learning_starts
     sb3.actor.features_extractor.load_state_dict(sb3.critic.features_extractor.state_dict())
     sb3.critic_target.load_state_dict(sb3.critic.state_dict())
-    shared = SharedEncoderSAC("MultiInputPolicy", env(), policy_kwargs=dict(KWARGS), **SETTINGS)
+    shared = SharedEncoderSAC("MultiInputPolicy", env(), policy_kwargs=dict(policy_kwargs), **SETTINGS)
     assert shared.actor.features_extractor is shared.critic.features_extractor
     shared.policy.load_state_dict(sb3.policy.state_dict())
     shared.replay_buffer = sb3.replay_buffer  # the same stored transitions (sampling reads only)
     shared.log_ent_coef.data.copy_(sb3.log_ent_coef.data)
     shared.set_logger(sb3.logger)
     return sb3, shared
+
+
+@pytest.fixture
+def pair():
+    return make_pair(KWARGS)
 
 
 def one_update(model) -> dict[str, float]:
@@ -164,3 +170,17 @@ def test_the_shifted_update_encodes_shifted_bevs_and_keeps_the_setting(pair, tmp
         assert moved > 0
     shared.save(tmp_path / "model.zip")
     assert SharedEncoderSAC.load(tmp_path / "model.zip", buffer_size=1).bev_shift_px == 2
+
+
+def test_more_q_heads_follow_sb3_and_survive_a_checkpoint(tmp_path):
+    """algo.sac.n_critics reaches SB3's policy; with four heads the update still matches SB3's (the target
+    and the actor take the minimum of all four) and a checkpoint keeps them."""
+    config = resolve_config("vlm_rl", ["algo.sac.n_critics=4"], "cpu")
+    assert policy_kwargs(config)["n_critics"] == 4
+    assert policy_kwargs(resolve_config("vlm_rl", [], "cpu"))["n_critics"] == 2
+    sb3, shared = make_pair(KWARGS | {"n_critics": 4})
+    assert len(shared.critic.q_networks) == len(shared.critic_target.q_networks) == 4
+    logged_sb3, logged_shared = one_update(sb3), one_update(shared)
+    assert logged_shared["train/critic_loss"] == pytest.approx(logged_sb3["train/critic_loss"], rel=1e-5)
+    shared.save(tmp_path / "model.zip")
+    assert len(SAC.load(tmp_path / "model.zip", buffer_size=1).critic.q_networks) == 4

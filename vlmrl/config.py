@@ -270,6 +270,13 @@ class SacConfig(Section):
         "(DrQ's augmentation; the ego is drawn in the BEV, so gaps to other cars are kept); 0: none. "
         "Needs shared_encoder",
     )
+    n_critics: int = Field(
+        2,
+        ge=1,
+        le=10,
+        description="Q heads (SB3's n_critics); the TD target and the actor take their minimum, so more heads "
+        "value states where they disagree lower (the ensemble pessimism of SAC-N, An et al. 2021)",
+    )
     crash_share: float = Field(
         0.0,
         ge=0,

@@ -69,7 +69,7 @@ class LabelledPPO(PPO):
 
 
 def policy_kwargs(config: ExperimentConfig) -> dict[str, Any]:
-    """SB3 policy arguments from the config: the BEV extractor, network sizes, gSDE settings."""
+    """SB3 policy arguments from the config: the BEV extractor, network sizes, Q heads, gSDE settings."""
     algo = config.algo
     kwargs: dict[str, Any] = {
         "features_extractor_class": BevStateExtractor,
@@ -82,7 +82,11 @@ def policy_kwargs(config: ExperimentConfig) -> dict[str, Any]:
     # Fused Adam: the same update as SB3's default Adam in one kernel per step (about 20 % of a CPU
     # SAC gradient step went to the per-tensor Adam loop). PPO keeps SB3's eps for its Adam.
     if algo.name == "sac":
-        kwargs |= {"net_arch": list(algo.net_arch), "log_std_init": algo.sac.log_std_init}
+        kwargs |= {
+            "net_arch": list(algo.net_arch),
+            "log_std_init": algo.sac.log_std_init,
+            "n_critics": algo.sac.n_critics,
+        }
         kwargs["optimizer_kwargs"] = {"fused": True}
     else:
         kwargs["net_arch"] = {"pi": list(algo.net_arch), "vf": list(algo.net_arch)}

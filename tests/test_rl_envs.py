@@ -89,10 +89,14 @@ def test_a_share_of_training_episodes_run_the_training_scenario_with_its_standin
 
 
 def test_a_scripted_training_episode_goes_on_past_the_scenarios_route_as_training_episodes_do():
-    """The scenario's route ends, and the training episode chains the next one (evaluation would end it)."""
+    """The scenario's route ends, and the training episode chains the next one (evaluation would end it);
+    the script, which measures along the spot's route, is updated no more."""
     env = build_env(scenario_config("env.training_scenario_share=1.0"), seed=0, with_frames=False)
     world = env.unwrapped
     env.reset(seed=0)
+    script_updated_on = []
+    update = world._script.update
+    world._script.update = lambda env: (script_updated_on.append(env.route_pair), update(env))
     pilot = Autopilot()
     first_route = world.route_pair
     for _ in range(3000):
@@ -101,7 +105,10 @@ def test_a_scripted_training_episode_goes_on_past_the_scenarios_route_as_trainin
         if world.route_pair[0] is None:  # a route chained from where the ego is
             break
     assert first_route == (world.spot.start, world.spot.goal) and world.route_pair[0] is None
-    assert world.scripted  # the script stays (its car drove on) until the episode ends
+    for _ in range(20):
+        env.step(pilot(world))
+    assert script_updated_on and set(script_updated_on) == {first_route}
+    assert world.scripted  # its outcome is still reported when the episode ends
     env.close()
 
 

@@ -84,10 +84,13 @@ class ScenarioEnv(DrivingEnv):
         return self._script is not None
 
     def step(self, action):
-        """The env's step, then the script's; the outcome in info["scenario"] once a scripted episode ends."""
+        """The env's step, then the script's while the ego drives the spot's route (a route chained on in
+        training is not the script's: it would measure against the wrong route); the outcome in
+        info["scenario"] once a scripted episode ends."""
         obs, reward, terminated, truncated, info = super().step(action)
         if self._script is not None:
-            self._script.update(self)
+            if self.route_pair[0] is not None:
+                self._script.update(self)
             if terminated or truncated:
                 info["scenario"] = self.outcome()
         return obs, reward, terminated, truncated, info

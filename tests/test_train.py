@@ -265,7 +265,7 @@ def test_validation_keeps_the_best_checkpoint_chosen_on_validation_routes(tmp_pa
     assert train("chen_sac", run_dir, 300, [*sets, "train.validation_seeds=[0,4]"]) == 0
     with open(run_dir / "validation.csv") as handle:
         rows = list(csv.DictReader(handle))
-    assert [int(r["step"]) for r in rows] == [150, 300]
+    assert [int(r["step"]) for r in rows] == [150, 300] and [r["episodes"] for r in rows] == ["4", "4"]
     best = json.loads((run_dir / "best" / "validation.json").read_text())
     ranked = max(rows, key=lambda r: (float(r["SR"]), float(r["RC"]), -float(r["CR"])))
     first_best = next(
@@ -317,11 +317,18 @@ def test_timed_validation_alone_validates_also_after_resume(tmp_path):
     first = validated_steps()
     assert len(first) == 2 and (run_dir / "best" / "validation.json").is_file()  # at 0.07 and at the end
     assert first[-1] + 1 == saved_timesteps(run_dir / "last" / "model.zip")
+    log = run_dir / "validation.csv"
+    older = [row[:4] + row[5:] for row in csv.reader(log.read_text().splitlines())]
+    assert older[0][3] == "gradient_steps" and "episodes" not in older[0]
+    log.write_text("".join(",".join(row) + "\n" for row in older))  # as a run of before the column wrote it
     resume = ["train", "--run-dir", str(run_dir), "--resume", "--no-progress"]
     assert main(resume) == 2  # the budget is spent
     assert main([*resume, "--minutes", "0.2"]) == 0
     resumed = validated_steps()
     assert resumed[: len(first)] == first and len(resumed) > len(first) and resumed[-1] > first[-1]
+    with open(log) as handle:
+        episodes = [row["episodes"] for row in csv.DictReader(handle)]
+    assert episodes == [""] * len(first) + ["1"] * (len(resumed) - len(first))
     assert resumed[-1] + 1 == saved_timesteps(run_dir / "last" / "model.zip")
     assert yaml.safe_load((run_dir / "config.yaml").read_text())["train"]["budget_minutes"] == 0.2
 

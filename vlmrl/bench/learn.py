@@ -308,11 +308,12 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _curve(path: Path) -> list[dict[str, float]]:
-    """validation.csv as a list of points (numbers only)."""
+    """validation.csv as a list of points (numbers; NaN where a run resumed from an older version left a
+    cell empty)."""
     if not path.is_file():
         return []
     with path.open() as handle:
-        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(handle)]
+        return [{k: float(v) if v else math.nan for k, v in row.items()} for row in csv.DictReader(handle)]
 
 
 def machine_speed() -> dict[str, float]:

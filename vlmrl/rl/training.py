@@ -5,7 +5,7 @@ Run folder layout:
   progress.csv, events.*      the metrics (CSV and TensorBoard)
   checkpoints/model_N_steps.zip
   validation.csv              each validation of a checkpoint: step, training minutes (wall, CPU), gradient
-                              steps, SR, RC, CR, CS, AS, DS
+                              steps, validation episodes, SR, RC, CR, CS, AS, DS
   best/                       model.zip and validation.json of the best validated checkpoint (BEST_RULE)
   last/                       model.zip, replay_buffer/ (SAC), trainer.json (episode tracker, training
                               minutes): what --resume continues
@@ -68,7 +68,10 @@ __all__ = [
 ]
 
 VALIDATION_FILE = "validation.csv"
-VALIDATION_COLUMNS = ("step", "minutes", "cpu_minutes", "gradient_steps", "SR", "RC", "CR", "CS", "AS", "DS")
+VALIDATION_COLUMNS = (
+    *("step", "minutes", "cpu_minutes", "gradient_steps", "episodes"),
+    *("SR", "RC", "CR", "CS", "AS", "DS"),
+)
 BEST_RULE = "highest validation SR, then highest RC, then lowest CR; a tie keeps the earlier checkpoint"
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 # The step count of a run that a time budget ends: out of reach, so the learning-rate schedule (over
@@ -539,12 +542,13 @@ class Trainer:
         summary = self.validator(session.model, checkpoint)
         session.clock.exclude(time.perf_counter() - wall0, time.process_time() - cpu0)
         counts = {"minutes": minutes, "cpu_minutes": cpu_minutes, "gradient_steps": session.model._n_updates}
-        log = self.run_dir / VALIDATION_FILE
-        row = [str(step), *(f"{(counts | summary)[k]:.6g}" for k in VALIDATION_COLUMNS[1:])]
-        with log.open("a") as out:
-            if out.tell() == 0:
-                out.write(",".join(VALIDATION_COLUMNS) + "\n")
-            out.write(",".join(row) + "\n")
+        from vlmrl.rl.logs import ResumableCsvFormat
+
+        # a run from before a column existed gains it, its earlier rows left empty there
+        log = ResumableCsvFormat(str(self.run_dir / VALIDATION_FILE))
+        values = counts | summary
+        log.write({"step": step} | {k: _six_digits(values[k]) for k in VALIDATION_COLUMNS[1:]}, {})
+        log.close()
         best = self.run_dir / BEST_DIR
         record = best / "validation.json"
         if record.is_file() and validation_key(summary) <= validation_key(
@@ -584,6 +588,11 @@ class Trainer:
         document = trainer_document(tracker.state_dict(), clock.minutes(), clock.cpu_minutes())
         (staging / TRAINER_FILE).write_text(json.dumps(document))
         replace_folder(staging, last)
+
+
+def _six_digits(value: float) -> float:
+    """A count as it is, a measure to 6 significant digits (the validation log's cells)."""
+    return value if isinstance(value, int) else float(f"{value:.6g}")
 
 
 def _remove(path: Path) -> None:

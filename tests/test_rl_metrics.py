@@ -107,6 +107,9 @@ def test_tracker_counts_the_training_scenarios_episodes_and_their_collisions_in_
     restored = EpisodeTracker(n_envs=1, window=4, scenario=True)
     restored.load_state_dict(json.loads(json.dumps(tracker.state_dict())))
     assert restored.scenario_metrics() == {"share": 0.5, "CR": 1.0}
-    old = {key: value for key, value in tracker.state_dict().items() if key != "recent_scripted"}
-    restored.load_state_dict(old)
+    saved = tracker.state_dict()
+    flags = [record.pop("scripted") for record in saved["recent"]]
+    restored.load_state_dict(saved | {"recent_scripted": flags})  # the flags beside the records (2026-12-24)
+    assert restored.scenario_metrics() == {"share": 0.5, "CR": 1.0}
+    restored.load_state_dict(saved)  # saved before scenarios were tracked
     assert restored.scenario_metrics()["share"] == 0.0 and math.isnan(restored.scenario_metrics()["CR"])

@@ -45,6 +45,7 @@ class EpisodeRecord:
     termination: int
     collision_manner: str | None = None  # a COLLISION_MANNERS name for a vehicle collision, else None
     collision_partner_standing: bool | None = None  # the car hit stood; None if unknown or no collision
+    scripted: bool = False  # the episode ran the training scenario (env.training_scenario)
 
     def to_dict(self) -> dict:
         """The record as a plain dict (for trainer.json)."""

@@ -17,7 +17,7 @@ import math
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, cast
 
 import numpy as np
@@ -57,7 +57,6 @@ class EpisodeTracker:
         self.scenario = scenario
         self.accumulators = [EpisodeAccumulator() for _ in range(n_envs)]
         self.recent: deque[EpisodeRecord] = deque(maxlen=window)
-        self.recent_scripted: deque[bool] = deque(maxlen=window)  # parallel to recent
         self.episodes = 0
 
     def observe(self, infos: list[dict[str, Any]], dones: np.ndarray) -> list[EpisodeRecord]:
@@ -66,8 +65,7 @@ class EpisodeTracker:
         for accumulator, info, done in zip(self.accumulators, infos, dones, strict=True):
             record = accumulator.step(info[STATE_INFO_KEY], bool(done), info.get("collision_manner"))
             if record is not None:
-                finished.append(record)
-                self.recent_scripted.append("scenario" in info)
+                finished.append(replace(record, scripted="scenario" in info))
         self.recent.extend(finished)
         self.episodes += len(finished)
         return finished
@@ -79,7 +77,7 @@ class EpisodeTracker:
     def scenario_metrics(self) -> dict[str, float]:
         """Over the last `window` episodes: the share that ran the training scenario, and their collision
         rate (NaN while none has)."""
-        scripted = [r for r, s in zip(self.recent, self.recent_scripted, strict=True) if s]
+        scripted = [r for r in self.recent if r.scripted]
         return {
             "share": len(scripted) / len(self.recent) if self.recent else math.nan,
             "CR": sum(r.collided for r in scripted) / len(scripted) if scripted else math.nan,
@@ -90,7 +88,6 @@ class EpisodeTracker:
         return {
             "episodes": self.episodes,
             "recent": [r.to_dict() for r in self.recent],
-            "recent_scripted": list(self.recent_scripted),
             "accumulators": [a.state_dict() for a in self.accumulators],
         }
 
@@ -98,10 +95,13 @@ class EpisodeTracker:
         """Restore counters and the window (saved before scenarios were tracked: none ran one); episodes cut
         by the checkpoint start afresh."""
         self.episodes = int(saved["episodes"])
+        records = [EpisodeRecord(**r) for r in saved["recent"]]
+        if "recent_scripted" in saved:  # trainer.json of 2026-12-24/25 kept the flags beside the records
+            records = [
+                replace(r, scripted=bool(s)) for r, s in zip(records, saved["recent_scripted"], strict=True)
+            ]
         self.recent.clear()
-        self.recent.extend(EpisodeRecord(**r) for r in saved["recent"])
-        self.recent_scripted.clear()
-        self.recent_scripted.extend(bool(s) for s in saved.get("recent_scripted", [False] * len(self.recent)))
+        self.recent.extend(records)
         for accumulator, state in zip(self.accumulators, saved["accumulators"], strict=False):
             accumulator.load_state_dict(state)
 

@@ -20,7 +20,6 @@ single run uses both cores (learner and labeller on separate ones), so its minut
 from __future__ import annotations
 
 import argparse
-import csv
 import math
 import os
 import time
@@ -308,12 +307,15 @@ def learn(job: dict[str, Any]) -> dict[str, Any]:
 
 
 def _curve(path: Path) -> list[dict[str, float]]:
-    """validation.csv as a list of points (numbers; NaN where a run resumed from an older version left a
-    cell empty)."""
-    if not path.is_file():
+    """validation.csv as a list of points (NaN where a run resumed from an older version left a cell empty)."""
+    from vlmrl.report.runs import read_csv_columns
+
+    columns = read_csv_columns(path) if path.is_file() else None
+    if columns is None:
         return []
-    with path.open() as handle:
-        return [{k: float(v) if v else math.nan for k, v in row.items()} for row in csv.DictReader(handle)]
+    return [
+        dict(zip(columns, map(float, values), strict=True)) for values in zip(*columns.values(), strict=True)
+    ]
 
 
 def machine_speed() -> dict[str, float]:

@@ -66,9 +66,10 @@ def log_rows(run_dir: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(handle))
 
 
-def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny_model, capsys):
+@pytest.mark.parametrize("in_worker", [False, True], ids=["inline", "collect_in_worker"])
+def test_sac_run_writes_checkpoints_and_logs_and_resume_continues(tmp_path, tiny_model, capsys, in_worker):
     run_dir = tmp_path / "sac"
-    sets = [f"vlm.model={tiny_model}", *SMALL_SAC]
+    sets = [f"vlm.model={tiny_model}", *SMALL_SAC, f"train.collect_in_worker={in_worker}"]
     # 400 steps end on a periodic log row (log_every 50, train_freq 16): the end of training adds none.
     assert train("vlm_rl", run_dir, 400, sets) == 0
     last_line = capsys.readouterr().err.strip().splitlines()[-1]
@@ -181,6 +182,10 @@ def test_bf16_chosen_on_another_cpu_resumes_and_evaluates_in_fp32_here(monkeypat
         (["--config", "vlm_rl_clip_bigg", "--run-dir", "RUN"], "ViT-bigG-14"),
         (["--config", "chen_sac", "--set", "env.map=no_such_town", "--run-dir", "RUN"], "no_such_town"),
         (["--config", "chen_sac", "--steps", "0", "--run-dir", "RUN"], "--steps must be at least 1"),
+        (
+            ["--config", "vlm_rl_ppo", "--set", "train.collect_in_worker=true", "--run-dir", "RUN"],
+            "train.collect_in_worker needs algo.name: sac",
+        ),
         (["--resume"], "--resume needs --run-dir"),
         (["--resume", "--run-dir", "RUN", "--seed", "3"], "drop --seed"),
     ],
@@ -216,11 +221,12 @@ def test_list_prints_every_method_config(capsys):
         assert f"\n{name} " in out
 
 
-def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path):
+@pytest.mark.parametrize("in_worker", [False, True], ids=["inline", "collect_in_worker"])
+def test_ctrl_c_saves_a_checkpoint_and_exits_cleanly(tmp_path, in_worker):
     run_dir = tmp_path / "interrupted"
     command = [sys.executable, "-m", "vlmrl", "train", "--config", "chen_sac", "--run-dir", str(run_dir)]
     command += ["--steps", "100000", "--no-progress"]
-    for item in [*SMALL_SAC, "train.checkpoint_every=100000"]:
+    for item in [*SMALL_SAC, "train.checkpoint_every=100000", f"train.collect_in_worker={in_worker}"]:
         command += ["--set", item]
     process = subprocess.Popen(
         command, stderr=subprocess.PIPE, text=True, env=os.environ | {"PYTHONUNBUFFERED": "1"}

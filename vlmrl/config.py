@@ -347,6 +347,11 @@ class TrainConfig(Section):
 
     total_steps: int = Field(1_000_000, ge=1)
     n_envs: int = Field(1, ge=1, description="environments; more than one run in subprocesses")
+    collect_in_worker: bool = Field(
+        False,
+        description="SAC: the envs and a copy of the actor in a worker process, collecting the next round "
+        "(one round stale) while the learner trains on this one; uses a second core (vlmrl.rl.collector)",
+    )
     device: Device = "auto"
     torch_threads: int = Field(
         1, ge=1, description="learner torch threads (more oversubscribes 2 cores next to the labeller)"
@@ -425,6 +430,15 @@ class ExperimentConfig(Section):
                     f"(algo.sac.buffer_size {self.algo.sac.buffer_size} over train.n_envs {n_envs}): "
                     "lower the queue or raise algo.sac.buffer_size"
                 )
+        return self
+
+    @model_validator(mode="after")
+    def _worker_collection_is_sac(self) -> ExperimentConfig:
+        """Only an off-policy learner can train while the next round is collected with older weights."""
+        if self.train.collect_in_worker and self.algo.name != "sac":
+            raise ValueError(
+                "train.collect_in_worker needs algo.name: sac (PPO learns from its own rollouts)"
+            )
         return self
 
     @model_validator(mode="after")

@@ -12,11 +12,16 @@ from typing import Any
 
 import torch as th
 from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.noise import ActionNoise
+from stable_baselines3.common.type_aliases import RolloutReturn, TrainFreq, TrainFrequencyUnit
 from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.common.vec_env import VecEnv
 
 from vlmrl.config import ExperimentConfig
 from vlmrl.rl.buffers import LabelledReplayBuffer, LabelledRolloutBuffer
+from vlmrl.rl.collector import WorkerVecEnv, collect_from_worker
 from vlmrl.rl.extractor import BevStateExtractor, set_autocast_bf16, use_channels_last
 from vlmrl.rl.labeller import RewardLabeller
 
@@ -51,6 +56,26 @@ class LabelledSAC(SAC):
     def attach_labeller(self, labeller: RewardLabeller) -> None:
         """Route stored transitions through the labeller; SAC samples only labelled rows."""
         self.replay_buffer.attach(labeller)
+
+    def collect_rollouts(
+        self,
+        env: VecEnv,
+        callback: BaseCallback,
+        train_freq: TrainFreq,
+        replay_buffer: ReplayBuffer,
+        action_noise: ActionNoise | None = None,
+        learning_starts: int = 0,
+        log_interval: int | None = None,
+    ) -> RolloutReturn:
+        """SB3's collection; with the envs in a collection worker, the worker's last round (`vlmrl.rl.collector`)."""
+        if isinstance(env, WorkerVecEnv):
+            assert action_noise is None and train_freq.unit == TrainFrequencyUnit.STEP
+            return collect_from_worker(
+                self, env, callback, train_freq.frequency, replay_buffer, learning_starts
+            )
+        return super().collect_rollouts(
+            env, callback, train_freq, replay_buffer, action_noise, learning_starts, log_interval
+        )
 
 
 class LabelledPPO(PPO):

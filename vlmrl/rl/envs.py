@@ -2,7 +2,8 @@
 
 `LabellingInputs` zeroes the env's reward (the labeller supplies the real one) and, for methods that
 need a VLM, adds the step's RGB frame to `info` so that it reaches the labeller from any process.
-More than one env runs in subprocesses (SB3's SubprocVecEnv); those ignore SIGINT and SIGTERM (a Ctrl-C
+More than one env runs in subprocesses (SB3's SubprocVecEnv), or all in one collection worker
+(`vlmrl.rl.collector`); those ignore SIGINT and SIGTERM (a Ctrl-C
 or a scheduler's stop reaches the whole process group), which the training process handles: it steps them
 to its checkpoint, then shuts them down.
 """
@@ -114,11 +115,17 @@ class EnvFactory:
 
 
 def make_vec_env(config: ExperimentConfig, n_envs: int, with_frames: bool):
-    """n_envs envs seeded seed, seed+1, ...: in this process for one, in subprocesses for more."""
+    """n_envs envs seeded seed, seed+1, ...: all in one collection worker with `train.collect_in_worker`,
+    else in this process for one and in subprocesses for more."""
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
-    subprocess = n_envs > 1
+    in_worker = config.train.collect_in_worker
+    subprocess = n_envs > 1 or in_worker
     factories: list[Callable[[], gym.Env]] = [
         EnvFactory(config, config.seed + rank, with_frames, subprocess, rank) for rank in range(n_envs)
     ]
+    if in_worker:
+        from vlmrl.rl.collector import WorkerVecEnv
+
+        return WorkerVecEnv(factories, config.seed)
     return SubprocVecEnv(factories) if subprocess else DummyVecEnv(factories)

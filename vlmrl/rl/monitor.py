@@ -121,11 +121,14 @@ class TrainingCallback(BaseCallback):
         measure_from: int = 0,
         budgets: tuple[TimeBudget, ...] = (),
         validation_due: Callable[[], bool] | None = None,
+        cpu_s: Callable[[], float] = time.process_time,
     ) -> None:
         """`save_checkpoint(step, validate)` writes a checkpoint (every `checkpoint_every` steps, and with
         `validate` whenever `validation_due()` and when a budget ends the run); the first of `budgets` spent
-        ends the run, and the first budget (not `total_steps`) is what the progress bar counts."""
+        ends the run, and the first budget (not `total_steps`) is what the progress bar counts; `cpu_s()`
+        is the run's CPU seconds (the process's, and a collection worker's) for the per-step rates."""
         super().__init__()
+        self.cpu_s = cpu_s
         self.budgets = budgets
         self.validation_due = validation_due
         self.budget_spent = False
@@ -260,7 +263,7 @@ class TrainingCallback(BaseCallback):
         return {
             "time": time.perf_counter(),
             "main_cpu_s": time.thread_time(),  # the callback runs on the training thread
-            "process_cpu_s": time.process_time(),
+            "process_cpu_s": self.cpu_s(),
             "steps": self.num_timesteps,
             "updates": self.model._n_updates,
             "embedded": self.labeller.embedded,

@@ -223,17 +223,24 @@ class TrainingClock:
     the time spent validating left out, so that budgets and curves count training work only, across
     resumes."""
 
-    def __init__(self, minutes: float = 0.0, cpu_minutes: float = 0.0) -> None:
+    def __init__(
+        self, minutes: float = 0.0, cpu_minutes: float = 0.0, worker_cpu_s: Callable[[], float] | None = None
+    ) -> None:
+        self._worker_cpu_s = worker_cpu_s
         self._wall0 = time.perf_counter() - 60.0 * minutes
-        self._cpu0 = time.process_time() - 60.0 * cpu_minutes
+        self._cpu0 = self.cpu_s() - 60.0 * cpu_minutes
+
+    def cpu_s(self) -> float:
+        """CPU seconds this process has used (all threads), plus its collection worker's if it has one."""
+        return time.process_time() + (self._worker_cpu_s() if self._worker_cpu_s is not None else 0.0)
 
     def minutes(self) -> float:
         """Wall-clock training minutes."""
         return (time.perf_counter() - self._wall0) / 60.0
 
     def cpu_minutes(self) -> float:
-        """Process CPU minutes of training (all threads: learner, labeller, env)."""
-        return (time.process_time() - self._cpu0) / 60.0
+        """CPU minutes of training (learner, labeller, env, and a collection worker)."""
+        return (self.cpu_s() - self._cpu0) / 60.0
 
     def exclude(self, wall_s: float, cpu_s: float) -> None:
         """Leave out a span that was not training (a validation)."""
@@ -377,6 +384,7 @@ class Trainer:
         """Env, labeller, episode tracker, clock and model: fresh, or restored from `last/` on --resume;
         reads only."""
         from vlmrl.rl.algorithms import LabelledSAC, build_model, load_model
+        from vlmrl.rl.collector import WorkerVecEnv
         from vlmrl.rl.envs import make_vec_env
         from vlmrl.rl.labeller import RewardLabeller
         from vlmrl.rl.monitor import EpisodeTracker
@@ -393,9 +401,10 @@ class Trainer:
         tracker = EpisodeTracker(
             train.n_envs, train.metrics_window, scenario=config.env.training_scenario is not None
         )
+        worker_cpu_s = env.worker_cpu_s if isinstance(env, WorkerVecEnv) else None
         if self.resume is None:
             model = build_model(config, env, device)
-            clock = TrainingClock()
+            clock = TrainingClock(worker_cpu_s=worker_cpu_s)
         else:
             last = self._last_dir()
             try:
@@ -409,7 +418,7 @@ class Trainer:
                     f"cannot resume {self.run_dir}: its {LAST_DIR}/{MODEL_FILE} or {TRAINER_FILE} does not "
                     f"load ({type(exc).__name__}: {reason}); start afresh with another --run-dir"
                 ) from None
-            clock = TrainingClock(self.resume.minutes, self.resume.cpu_minutes)
+            clock = TrainingClock(self.resume.minutes, self.resume.cpu_minutes, worker_cpu_s)
         model.attach_labeller(labeller)
         if self.resume is not None and isinstance(model, LabelledSAC):
             model.replay_buffer.load_from(self._last_dir() / REPLAY_DIR)
@@ -474,6 +483,7 @@ class Trainer:
             measure_from=self.measure_from,
             budgets=budgets,
             validation_due=validation_due if every_minutes else None,
+            cpu_s=clock.cpu_s,
         )
         callback.stop_requested = self.stop_signal is not None
         return callback
@@ -538,9 +548,9 @@ class Trainer:
         """Score one checkpoint on the validation routes, log it, and keep it as best/ if it ranks first."""
         assert self.validator is not None and self.run_dir is not None
         minutes, cpu_minutes = session.clock.minutes(), session.clock.cpu_minutes()
-        wall0, cpu0 = time.perf_counter(), time.process_time()
+        wall0, cpu0 = time.perf_counter(), session.clock.cpu_s()
         summary = self.validator(session.model, checkpoint)
-        session.clock.exclude(time.perf_counter() - wall0, time.process_time() - cpu0)
+        session.clock.exclude(time.perf_counter() - wall0, session.clock.cpu_s() - cpu0)
         counts = {"minutes": minutes, "cpu_minutes": cpu_minutes, "gradient_steps": session.model._n_updates}
         from vlmrl.rl.logs import ResumableCsvFormat
 

@@ -71,6 +71,9 @@ def _serve(conn: Connection, factories: Sequence[Callable[[], gym.Env]], seed: i
                     venv.seed(seeds[0])
                 venv.set_options(options)
                 obs = result = venv.reset()
+            elif command == "step":
+                result = venv.step(payload)
+                obs = result[0]
             elif command == "round":
                 result, obs = _collect(venv, policy, obs, **payload)
             else:  # "call": a VecEnv method by name (get_attr, env_method, ...)
@@ -203,7 +206,7 @@ class WorkerVecEnv(VecEnv):
         self._actions = actions
 
     def step_wait(self) -> Any:
-        return self._request("call", ("step", (self._actions,), {}))
+        return self._request("step", self._actions)
 
     def close(self) -> None:
         if self._closed:

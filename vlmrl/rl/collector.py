@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
+import torch as th
 from stable_baselines3.common.type_aliases import RolloutReturn
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
@@ -41,8 +42,6 @@ def _serve(conn: Connection, factories: Sequence[Callable[[], gym.Env]], seed: i
     """The worker's loop: build the envs, then answer (command, payload) requests until "close"."""
     for signum in (signal.SIGINT, signal.SIGTERM):  # the trainer stops its workers itself
         signal.signal(signum, signal.SIG_IGN)
-    import torch as th
-
     th.set_num_threads(1)
     th.manual_seed(seed)
     try:
@@ -119,8 +118,6 @@ def _collect(
 def _torch_bytes(value: Any) -> bytes:
     """`value` saved by torch into bytes: tensors travel as plain bytes (a multiprocessing pipe would move
     each through its own shared-memory file and a file-descriptor handover)."""
-    import torch as th
-
     blob = io.BytesIO()
     th.save(value, blob)
     return blob.getvalue()
@@ -128,8 +125,6 @@ def _torch_bytes(value: Any) -> bytes:
 
 def _from_torch_bytes(blob: bytes) -> Any:
     """What `_torch_bytes` saved (our own policy object, so not weights_only)."""
-    import torch as th
-
     return th.load(io.BytesIO(blob), weights_only=False)
 
 

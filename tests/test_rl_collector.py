@@ -38,13 +38,19 @@ def worker(config):
     env.close()
 
 
-def test_worker_envs_step_as_the_same_envs_here_and_forward_vec_env_calls(config, worker):
-    here = DummyVecEnv([EnvFactory(config, config.seed, False, in_subprocess=False)])
+@pytest.mark.parametrize("n_envs", [1, 2])
+def test_worker_envs_step_as_the_same_envs_here_and_forward_vec_env_calls(config, n_envs):
+    def factories(in_subprocess: bool) -> list[EnvFactory]:
+        return [EnvFactory(config, config.seed + rank, False, in_subprocess, rank) for rank in range(n_envs)]
+
+    here = DummyVecEnv(factories(in_subprocess=False))
+    worker = WorkerVecEnv(factories(in_subprocess=True), config.seed)
+    assert worker.num_envs == n_envs
     for env in (here, worker):
         env.seed(7)
     obs_here, obs_worker = here.reset(), worker.reset()
     assert obs_worker.keys() == obs_here.keys()
-    actions = np.random.default_rng(0).uniform(-1, 1, size=(40, 1, 2)).astype(np.float32)
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(40, n_envs, 2)).astype(np.float32)
     for action in actions:
         for key in obs_here:
             np.testing.assert_array_equal(obs_worker[key], obs_here[key])
@@ -53,11 +59,12 @@ def test_worker_envs_step_as_the_same_envs_here_and_forward_vec_env_calls(config
         np.testing.assert_array_equal(rewards_worker, rewards_here)
         np.testing.assert_array_equal(dones_worker, dones_here)
     here.close()
-    assert worker.get_attr("with_frames") == [False]
+    assert worker.get_attr("with_frames") == [False] * n_envs
     assert worker.worker_cpu_s() > 0.0
     with pytest.raises(AttributeError, match="in the collection worker"):
         worker.env_method("no_such_method")
-    assert worker.get_attr("with_frames") == [False]  # an error leaves the worker serving
+    assert worker.get_attr("with_frames") == [False] * n_envs  # an error leaves the worker serving
+    worker.close()
 
 
 def test_a_round_acts_with_the_weights_it_started_with(config, worker):

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 
+import numpy as np
 import pytest
 
 from vlmrl.config import load_config
@@ -12,7 +14,8 @@ from vlmrl.core.errors import UserError
 from vlmrl.core.state import Termination
 from vlmrl.envs.autopilot import Autopilot
 from vlmrl.rewards.factors import failed
-from vlmrl.rl.envs import build_env
+from vlmrl.rl.envs import CPU_INFO_KEY, CpuCountedSubprocVecEnv, build_env, make_vec_env
+from vlmrl.rl.training import TrainingClock
 
 
 def test_a_training_env_stalls_after_the_configs_stall_time():
@@ -152,3 +155,24 @@ def test_an_unknown_training_scenario_is_refused_before_the_run_starts(tmp_path)
     )
     assert result.returncode == 2 and "unknown scenario 'no_such_preset'" in result.stderr, result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and not run_dir.exists()
+
+
+def test_two_envs_in_subprocesses_report_their_cpu_time_to_the_training_clock():
+    """time.process_time in the training process does not see its env subprocesses: they report theirs, so
+    that train.budget_cpu_minutes counts it."""
+    config = load_config("chen_sac", ["train.n_envs=2"])
+    env = make_vec_env(config, 2, with_frames=False)
+    try:
+        assert isinstance(env, CpuCountedSubprocVecEnv)
+        clock = TrainingClock(worker_cpu_s=env.worker_cpu_s)
+        env.reset()
+        before_s, own_before_s = env.worker_cpu_s(), time.process_time()
+        for _ in range(150):
+            _, _, _, infos = env.step(np.zeros((2, 2), np.float32))
+            assert all(CPU_INFO_KEY not in info for info in infos)
+        children_s = env.worker_cpu_s() - before_s
+        own_s = time.process_time() - own_before_s
+        assert children_s > 0.05  # 150 steps of two envs with traffic
+        assert clock.cpu_minutes() * 60.0 >= children_s + own_s - 0.01
+    finally:
+        env.close()

@@ -384,7 +384,10 @@ class TrainConfig(Section):
         None, gt=0, description="stop with a checkpoint after this many wall-clock minutes of training"
     )
     budget_cpu_minutes: float | None = Field(
-        None, gt=0, description="stop with a checkpoint after this much process CPU time (minutes)"
+        None,
+        gt=0,
+        description="stop with a checkpoint after this much CPU time (minutes) of the training process and "
+        "of its env subprocesses or collection worker",
     )
     log_every: int = Field(1_000, ge=1, description="env steps between CSV/TensorBoard rows")
     metrics_window: int = Field(100, ge=1, description="episodes the training metrics average over")

@@ -231,7 +231,8 @@ class TrainingClock:
         self._cpu0 = self.cpu_s() - 60.0 * cpu_minutes
 
     def cpu_s(self) -> float:
-        """CPU seconds this process has used (all threads), plus its collection worker's if it has one."""
+        """CPU seconds this process has used (all threads), plus its env subprocesses' or collection
+        worker's."""
         return time.process_time() + (self._worker_cpu_s() if self._worker_cpu_s is not None else 0.0)
 
     def minutes(self) -> float:
@@ -239,7 +240,7 @@ class TrainingClock:
         return (time.perf_counter() - self._wall0) / 60.0
 
     def cpu_minutes(self) -> float:
-        """CPU minutes of training (learner, labeller, env, and a collection worker)."""
+        """CPU minutes of training (learner, labeller, envs, and their subprocesses or collection worker)."""
         return (self.cpu_s() - self._cpu0) / 60.0
 
     def exclude(self, wall_s: float, cpu_s: float) -> None:
@@ -385,7 +386,7 @@ class Trainer:
         reads only."""
         from vlmrl.rl.algorithms import LabelledSAC, build_model, load_model
         from vlmrl.rl.collector import WorkerVecEnv
-        from vlmrl.rl.envs import make_vec_env
+        from vlmrl.rl.envs import CpuCountedSubprocVecEnv, make_vec_env
         from vlmrl.rl.labeller import RewardLabeller
         from vlmrl.rl.monitor import EpisodeTracker
 
@@ -401,7 +402,7 @@ class Trainer:
         tracker = EpisodeTracker(
             train.n_envs, train.metrics_window, scenario=config.env.training_scenario is not None
         )
-        worker_cpu_s = env.worker_cpu_s if isinstance(env, WorkerVecEnv) else None
+        worker_cpu_s = env.worker_cpu_s if isinstance(env, WorkerVecEnv | CpuCountedSubprocVecEnv) else None
         if self.resume is None:
             model = build_model(config, env, device)
             clock = TrainingClock(worker_cpu_s=worker_cpu_s)

@@ -1,7 +1,7 @@
 """Collection in a worker process (`train.collect_in_worker`): the worker's envs step as the same envs in
 this process do, a round is collected with the actor's weights from when it started (not the ones trained
 after), random actions come before `learning_starts` only, errors arrive with their kind, and the training
-clock counts the worker's CPU time."""
+clock counts the worker's CPU time (its memory is reported too)."""
 
 from __future__ import annotations
 
@@ -61,6 +61,7 @@ def test_worker_envs_step_as_the_same_envs_here_and_forward_vec_env_calls(config
     here.close()
     assert worker.get_attr("with_frames") == [False] * n_envs
     assert worker.worker_cpu_s() > 0.0
+    assert 50.0 < worker.worker_peak_rss_mb() < 8000.0  # torch and the envs, in MB
     with pytest.raises(AttributeError, match="in the collection worker"):
         worker.env_method("no_such_method")
     assert worker.get_attr("with_frames") == [False] * n_envs  # an error leaves the worker serving

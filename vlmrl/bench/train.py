@@ -76,7 +76,7 @@ def measure(config, warmup: int | None) -> dict[str, Any]:
     trainer = Trainer(config, None, show_progress=True, checkpoints=False, measure_from=warmup)
     summary = trainer.run()
     window = summary.window
-    return {
+    result = {
         "reward_method": config.reward.method,
         "vlm_model": config.vlm.model if trainer.method.needs_vlm else None,
         "steps": summary.steps,
@@ -96,10 +96,14 @@ def measure(config, warmup: int | None) -> dict[str, Any]:
         "uncontended_env_steps_per_second_bound": round(1000.0 / window["main_thread_cpu_ms_per_step"], 1),
         "peak_rss_mb": peak_rss_mb(),
     }
+    if summary.worker_peak_rss_mb is not None:  # a forkserver's child: not in this process's getrusage
+        result["worker_peak_rss_mb"] = round(summary.worker_peak_rss_mb, 1)
+    return result
 
 
 def peak_rss_mb() -> float:
-    """Peak resident memory of this process plus the largest child (subprocess envs), in MB."""
-    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    return round((own + children) / 1024.0, 1)
+    """Peak resident memory of this process plus the largest child (subprocess envs), in MB; a collection
+    worker's is `worker_peak_rss_mb`."""
+    from vlmrl.rl.monitor import peak_rss_mb as process_peak_rss_mb
+
+    return round(process_peak_rss_mb() + process_peak_rss_mb(resource.RUSAGE_CHILDREN), 1)

@@ -27,6 +27,8 @@ import torch as th
 from stable_baselines3.common.type_aliases import RolloutReturn
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
+from vlmrl.rl.monitor import peak_rss_mb
+
 if TYPE_CHECKING:
     from stable_baselines3.common.buffers import ReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback
@@ -81,7 +83,7 @@ def _serve(conn: Connection, factories: Sequence[Callable[[], gym.Env]], seed: i
         except Exception as exc:
             _send_error(conn, exc)
             continue
-        conn.send(("ok", (result, time.process_time())))
+        conn.send(("ok", (result, time.process_time(), peak_rss_mb())))
 
 
 def _collect(
@@ -141,7 +143,8 @@ def _send_error(conn: Connection, exc: Exception) -> None:
 
 class WorkerVecEnv(VecEnv):
     """The envs of `factories` in a worker process, stepped in rounds by `start_round`/`finish_round` (and,
-    as any VecEnv, one step at a time); `worker_cpu_s()` is the worker's CPU time since it was ready."""
+    as any VecEnv, one step at a time); `worker_cpu_s()` is the worker's CPU time since it was ready and
+    `worker_peak_rss_mb()` its peak memory (a forkserver's child is not this process's child to getrusage)."""
 
     def __init__(self, factories: Sequence[Callable[[], gym.Env]], seed: int) -> None:
         methods = mp.get_all_start_methods()
@@ -154,12 +157,17 @@ class WorkerVecEnv(VecEnv):
         self._policy_sent = False
         self._closed = False
         self._worker_cpu_s = 0.0
+        self._worker_peak_rss_mb = 0.0
         n_envs, observation_space, action_space, self._cpu_ready_s = self._receive()
         super().__init__(n_envs, observation_space, action_space)
 
     def worker_cpu_s(self) -> float:
         """CPU seconds the worker has used since its envs were built, as of its last answer."""
         return self._worker_cpu_s
+
+    def worker_peak_rss_mb(self) -> float:
+        """The worker's peak resident memory in MB, as of its last answer."""
+        return self._worker_peak_rss_mb
 
     @property
     def round_in_flight(self) -> bool:
@@ -242,7 +250,7 @@ class WorkerVecEnv(VecEnv):
         return self._receive_result()
 
     def _receive_result(self) -> Any:
-        result, cpu_s = self._receive()
+        result, cpu_s, self._worker_peak_rss_mb = self._receive()
         self._worker_cpu_s = cpu_s - self._cpu_ready_s
         return result
 

@@ -14,6 +14,8 @@ the callback ends training it stores the current transition itself, which SB3 wo
 from __future__ import annotations
 
 import math
+import resource
+import sys
 import time
 from collections import deque
 from collections.abc import Callable
@@ -29,6 +31,12 @@ from vlmrl.rl.buffers import STATE_INFO_KEY
 from vlmrl.rl.labeller import RewardLabeller
 
 PROGRESS_INTERVAL_S = 0.5
+
+
+def peak_rss_mb(who: int = resource.RUSAGE_SELF) -> float:
+    """Peak resident memory in MB of this process, or with RUSAGE_CHILDREN of its largest child that has
+    ended (getrusage gives kB on Linux, bytes on macOS)."""
+    return resource.getrusage(who).ru_maxrss / (1024.0 * 1024.0 if sys.platform == "darwin" else 1024.0)
 
 
 @dataclass(frozen=True)

@@ -105,6 +105,7 @@ class TrainingSummary:
     labeller: dict[str, float] = field(default_factory=dict)
     window: dict[str, float] = field(default_factory=dict)  # rates from `measure_from` to the end
     stop_signal: int | None = None  # the signal number that stopped it
+    worker_peak_rss_mb: float | None = None  # a collection worker's peak memory (`train.collect_in_worker`)
 
 
 def resolve_config(
@@ -526,7 +527,9 @@ class Trainer:
         window: dict[str, float],
     ) -> TrainingSummary:
         """What the run did: steps, rates, the last episodes' metrics, the labeller's counters."""
-        model = session.model
+        from vlmrl.rl.collector import WorkerVecEnv
+
+        model, env = session.model, session.env
         steps = model.num_timesteps - start_step
         updates = model._n_updates - start_updates
         return TrainingSummary(
@@ -543,6 +546,7 @@ class Trainer:
             metrics=session.tracker.metrics(),
             labeller=session.labeller.stats(),
             window=window,
+            worker_peak_rss_mb=env.worker_peak_rss_mb() if isinstance(env, WorkerVecEnv) else None,
         )
 
     def _validate(self, session: _Session, step: int, checkpoint: Path) -> None:

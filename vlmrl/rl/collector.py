@@ -126,8 +126,9 @@ def _torch_bytes(value: Any) -> bytes:
 
 
 def _from_torch_bytes(blob: bytes) -> Any:
-    """What `_torch_bytes` saved (our own policy object, so not weights_only)."""
-    return th.load(io.BytesIO(blob), weights_only=False)
+    """What `_torch_bytes` saved (our own policy object, so not weights_only), on the CPU: the worker acts
+    there whatever the learner's device, so it never opens a second CUDA context."""
+    return th.load(io.BytesIO(blob), map_location="cpu", weights_only=False)
 
 
 def _send_error(conn: Connection, exc: Exception) -> None:

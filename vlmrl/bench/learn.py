@@ -11,8 +11,9 @@ with the budget the same work would take on the development machine.
 
 `--vs NAME` trains a second config under the same budget at the same time: each run in its own process
 pinned to one core (its learner, labeller and env share that core, and so does a `train.collect_in_worker`
-worker, which then gains nothing), so both get the same machine. A single run uses both cores (learner and labeller on separate ones), so its minutes buy about twice a
-`--vs` run's work. The run folders stay: an interrupted run continues with `vlmrl train --resume`.
+worker, which then gains nothing), so both get the same machine. A single run uses both cores (learner and
+labeller on separate ones), so its minutes buy about twice a `--vs` run's work. The run folders stay: an
+interrupted run continues with `vlmrl train --resume`.
 `RESULT_FILE` in the `--run-dir` folder holds the machine figures and `reference_minutes` from the start on
 (an interrupted run keeps them) and the whole JSON once the command ends.
 """

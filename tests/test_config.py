@@ -122,3 +122,5 @@ def test_doctor_runs_and_exits_0(capsys):
     cpu = json.loads(capsys.readouterr().out)["cpu"]
     assert cpu["native_bf16"] is native and cpu["cores"] == os.cpu_count() and cpu["capability"]
     assert cpu["profile_bf16"] is native
+    assert cpu["profile_collect_in_worker"] is (cpu["usable_cpus"] >= 2)
+    assert ("worker process" if cpu["usable_cpus"] >= 2 else "between its updates") in out

@@ -18,7 +18,9 @@ import yaml
 from stable_baselines3.common.save_util import load_from_zip_file
 
 from vlmrl.cli import main
-from vlmrl.rl.profiles import CPU_CHANGES, NATIVE_BF16_CHANGES
+from vlmrl.core.machine import usable_cpus
+from vlmrl.rl import profiles
+from vlmrl.rl.profiles import CPU_CHANGES, MULTI_CORE_SAC_CHANGES, NATIVE_BF16_CHANGES
 from vlmrl.rl.training import resolve_config
 from vlmrl.vlm import torch_encoder
 from vlmrl.vlm.open_clip_backend import TINY_TEST_ARCH, OpenClipEncoder
@@ -123,7 +125,8 @@ def test_ppo_run_writes_checkpoints_and_logs(tmp_path, tiny_model):
 def test_cpu_profile_changes_are_applied_and_recorded():
     cpu = resolve_config("vlm_rl", profile="cpu")
     bf16 = NATIVE_BF16_CHANGES if torch_encoder.cpu_supports_bf16() else {}
-    assert cpu.profile.name == "cpu" and cpu.profile.changes == {**bf16, **CPU_CHANGES["sac"]}
+    worker = MULTI_CORE_SAC_CHANGES if usable_cpus() >= 2 else {}
+    assert cpu.profile.name == "cpu" and cpu.profile.changes == {**bf16, **CPU_CHANGES["sac"], **worker}
     assert cpu.algo.sac.gradient_steps == CPU_CHANGES["sac"]["algo.sac.gradient_steps"]
     assert cpu.algo.sac.shared_encoder and not resolve_config("vlm_rl", profile="gpu").algo.sac.shared_encoder
     gpu = resolve_config("vlm_rl", profile="gpu")
@@ -131,6 +134,32 @@ def test_cpu_profile_changes_are_applied_and_recorded():
     mine = resolve_config("vlm_rl", ["algo.sac.batch_size=32"], profile="cpu")
     assert mine.algo.sac.batch_size == 32 and "algo.sac.batch_size" not in mine.profile.changes
     assert resolve_config("vlm_rl_ppo", profile="cpu").profile.changes == {**bf16, **CPU_CHANGES["ppo"]}
+
+
+@pytest.mark.parametrize("cpus", [1, 2])
+def test_cpu_profile_collects_in_a_worker_where_sac_has_a_second_core(monkeypatch, cpus):
+    """SB3's loop leaves a second core idle, and a collection worker used it for 29 % more env steps per
+    minute; never for PPO, on one core (a pinned `bench learn --vs` run) or against a CARLA server."""
+    monkeypatch.setattr(profiles, "usable_cpus", lambda: cpus)
+    sac = resolve_config("vlm_rl", profile="cpu")
+    assert sac.train.collect_in_worker is (cpus >= 2)
+    assert ("train.collect_in_worker" in sac.profile.changes) is (cpus >= 2)
+    assert not resolve_config("vlm_rl", profile="gpu").train.collect_in_worker
+    assert not resolve_config("vlm_rl_ppo", profile="cpu").train.collect_in_worker
+    assert not resolve_config("vlm_rl", ["env.world=carla"], profile="cpu").train.collect_in_worker
+    mine = resolve_config("vlm_rl", ["train.collect_in_worker=false"], profile="cpu")
+    assert not mine.train.collect_in_worker and "train.collect_in_worker" not in mine.profile.changes
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this OS")
+def test_usable_cpus_follow_the_affinity_mask():
+    everything = os.sched_getaffinity(0)
+    try:
+        os.sched_setaffinity(0, {min(everything)})
+        assert usable_cpus() == 1
+    finally:
+        os.sched_setaffinity(0, everything)
+    assert usable_cpus() == len(everything)
 
 
 @pytest.mark.parametrize("native", [True, False])

@@ -350,7 +350,8 @@ class TrainConfig(Section):
     collect_in_worker: bool = Field(
         False,
         description="SAC: the envs and a copy of the actor in a worker process, collecting the next round "
-        "(one round stale) while the learner trains on this one; uses a second core (vlmrl.rl.collector)",
+        "(one round stale) while the learner trains on this one; uses a second core (vlmrl.rl.collector). "
+        "The cpu profile turns it on for the embedded simulator where the run may use two cores or more",
     )
     device: Device = "auto"
     torch_threads: int = Field(

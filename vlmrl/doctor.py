@@ -82,6 +82,11 @@ def run(args: argparse.Namespace) -> int:
             if cpu["profile_bf16"]
             else ": the cpu profile trains in fp32"
         )
+        + (
+            f"; SAC collects in a worker process (usable cores: {cpu['usable_cpus']})"
+            if cpu["profile_collect_in_worker"]
+            else f"; SAC collects between its updates (usable cores: {cpu['usable_cpus']})"
+        )
     )
     weights = report["vlm_weights"]
     print(
@@ -108,18 +113,22 @@ def _version(distribution: str) -> str | None:
 
 
 def _cpu() -> dict[str, Any]:
-    """Core count, torch's vector capability, whether bf16 is native here, and whether the cpu profile
-    therefore trains under bf16 autocast (asked of the profile itself)."""
+    """Core count, torch's vector capability, whether bf16 is native here, and what the cpu profile
+    therefore chooses (asked of the profile itself): bf16 autocast, and SAC's collection worker."""
     import torch
 
+    from vlmrl.core.machine import usable_cpus
     from vlmrl.rl.profiles import profile_changes
     from vlmrl.vlm.torch_encoder import cpu_supports_bf16
 
+    changes = profile_changes("cpu", "sac")
     return {
         "cores": os.cpu_count(),
         "capability": torch.backends.cpu.get_cpu_capability(),
         "native_bf16": cpu_supports_bf16(),
-        "profile_bf16": bool(profile_changes("cpu", "sac").get("algo.autocast_bf16", False)),
+        "usable_cpus": usable_cpus(),
+        "profile_bf16": bool(changes.get("algo.autocast_bf16", False)),
+        "profile_collect_in_worker": bool(changes.get("train.collect_in_worker", False)),
     }
 
 

@@ -10,9 +10,10 @@ the minutes to validation SR 0.5 / 0.8 / 0.9, and the machine's speed on two fix
 with the budget the same work would take on the development machine.
 
 `--vs NAME` trains a second config under the same budget at the same time: each run in its own process
-pinned to one core (its learner, labeller and env share that core, and so does a `train.collect_in_worker`
-worker, which then gains nothing), so both get the same machine. A single run uses both cores (learner and
-labeller on separate ones), so its minutes buy about twice a `--vs` run's work. The run folders stay: an
+pinned to one core (its learner, labeller and env share that core; with one usable core the cpu profile
+leaves `train.collect_in_worker` off, since a worker there would only share it), so both get the same
+machine. A single run uses both cores (with the cpu profile the envs collect in a worker process beside
+the learner), so its minutes buy about twice a `--vs` run's work. The run folders stay: an
 interrupted run continues with `vlmrl train --resume`.
 `RESULT_FILE` in the `--run-dir` folder holds the machine figures and `reference_minutes` from the start on
 (an interrupted run keeps them) and the whole JSON once the command ends.

@@ -7,11 +7,11 @@ a second stops them at once.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 
 from vlmrl.core.errors import UserError
+from vlmrl.core.machine import usable_cpus
 from vlmrl.experiment.execute import Echo, echo_stderr, execute_run
 from vlmrl.experiment.plan import Plan, RunSpec
 from vlmrl.experiment.supervise import POLL_S, StopFlag
@@ -25,11 +25,7 @@ Heartbeat = Callable[..., None]  # heartbeat(force=False): save suite.json (when
 
 def default_jobs() -> int:
     """Runs at a time on this machine: its CPUs / 2 (one learner and one labeller thread per run)."""
-    try:
-        cpus = len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        cpus = os.cpu_count() or 1
-    return max(1, cpus // CPUS_PER_RUN)
+    return max(1, usable_cpus() // CPUS_PER_RUN)
 
 
 def run_local(plan: Plan, todo: list[RunSpec], jobs: int, echo: Echo, heartbeat: Heartbeat) -> bool:

@@ -1,6 +1,6 @@
 """Hardware profiles: `gpu` keeps a method's file as written (the paper's settings); `cpu` sizes the
-update work, and how long a training episode may stand still, for two CPU cores and a budget of minutes,
-without changing the method (reward, observation, network, algorithm) or the evaluation.
+update work, how long a training episode may stand still and where SAC collects, for two CPU cores and a
+budget of minutes, without changing the method (reward, observation, network, algorithm) or the evaluation.
 
 The CPU profile's values were chosen by measuring env steps per second and learning per wall-clock
 minute on 2 cores (docs/results/README.md). The changes are recorded in the run's saved config under
@@ -13,6 +13,7 @@ from typing import Any
 
 from vlmrl.config import ExperimentConfig
 from vlmrl.core.errors import UserError
+from vlmrl.core.machine import usable_cpus
 
 PROFILES = ("cpu", "gpu")
 
@@ -50,6 +51,14 @@ CPU_CHANGES: dict[str, dict[str, Any]] = {
 # AVX2-only CPU (AMD EPYC), where bf16 is emulated, one SB3 SAC gradient step took 5,844 ms against 427 ms.
 NATIVE_BF16_CHANGES: dict[str, Any] = {"algo.autocast_bf16": True}
 
+# Only for SAC in the embedded simulator on two or more usable cores: SB3's collect-then-train loop leaves
+# the second core idle, and the envs and a copy of the actor in a worker process (vlmrl.rl.collector)
+# collect the next round while SAC trains. 29 % more env steps and updates per wall-clock minute at the same
+# CPU per step. Three grid_small seeds of 30 wall-clock minutes with it drove test SR 0.93 / 1.00 / 0.93
+# (docs/results, "Three seeds with the collection worker"). A run pinned to one core (`bench learn --vs`)
+# has no second core to give, and the worker has not yet run against a CARLA server.
+MULTI_CORE_SAC_CHANGES: dict[str, Any] = {"train.collect_in_worker": True}
+
 
 def default_profile() -> str:
     """`gpu` when CUDA is available, else `cpu`."""
@@ -58,15 +67,19 @@ def default_profile() -> str:
     return "gpu" if torch.cuda.is_available() else "cpu"
 
 
-def profile_changes(profile: str, algo_name: str) -> dict[str, Any]:
-    """The dotted-key overrides a profile applies to a config of algorithm `algo_name` on this machine."""
+def profile_changes(profile: str, algo_name: str, world: str = "sim") -> dict[str, Any]:
+    """The dotted-key overrides a profile applies to a config of algorithm `algo_name` in `world` on this
+    machine, as far as this process may use it."""
     if profile not in PROFILES:
         raise UserError(f"unknown profile {profile!r}: use one of {', '.join(PROFILES)}")
     if profile == "gpu":
         return {}
     from vlmrl.vlm.torch_encoder import cpu_supports_bf16
 
-    return {**(NATIVE_BF16_CHANGES if cpu_supports_bf16() else {}), **CPU_CHANGES[algo_name]}
+    changes = {**(NATIVE_BF16_CHANGES if cpu_supports_bf16() else {}), **CPU_CHANGES[algo_name]}
+    if algo_name == "sac" and world == "sim" and usable_cpus() >= 2:
+        changes |= MULTI_CORE_SAC_CHANGES
+    return changes
 
 
 def refit_to_this_machine(config: ExperimentConfig) -> str | None:

@@ -123,7 +123,7 @@ def resolve_config(
     flags += [f"train.n_envs={n_envs}"] if n_envs is not None else []
     as_written = load_config(name_or_file, sets + flags)
     profile = profile or default_profile()
-    changes = profile_changes(profile, as_written.algo.name)
+    changes = profile_changes(profile, as_written.algo.name, as_written.env.world)
     overrides = [f"{key}={json.dumps(value)}" for key, value in changes.items()]
     config = load_config(name_or_file, overrides + sets + flags + [f"profile.name={profile}"])
     dumped = config.model_dump()

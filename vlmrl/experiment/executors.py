@@ -16,7 +16,7 @@ from vlmrl.experiment.execute import Echo, echo_stderr, execute_run
 from vlmrl.experiment.plan import Plan, RunSpec
 from vlmrl.experiment.supervise import POLL_S, StopFlag
 
-CPUS_PER_RUN = 2  # one learner thread and one reward-labeller thread (train.torch_threads, labeller_threads)
+CPUS_PER_RUN = 2  # the learner; beside it the reward labeller and the cpu profile's collection worker
 WAIT_S = 4 * POLL_S  # how long the driver waits for a run to end before its heartbeat
 STOPPING = "vlmrl experiment: stopping: each run saves a checkpoint (Ctrl-C again to stop at once)"
 
@@ -24,7 +24,7 @@ Heartbeat = Callable[..., None]  # heartbeat(force=False): save suite.json (when
 
 
 def default_jobs() -> int:
-    """Runs at a time on this machine: its CPUs / 2 (one learner and one labeller thread per run)."""
+    """Runs at a time on this machine: the CPUs this process may use / CPUS_PER_RUN."""
     return max(1, usable_cpus() // CPUS_PER_RUN)
 
 

@@ -83,10 +83,11 @@ def run(args: argparse.Namespace) -> int:
             else ": the cpu profile trains in fp32"
         )
         + (
-            f"; SAC collects in a worker process (usable cores: {cpu['usable_cpus']})"
+            "; SAC collects in a worker process"
             if cpu["profile_collect_in_worker"]
-            else f"; SAC collects between its updates (usable cores: {cpu['usable_cpus']})"
+            else "; SAC collects between its updates"
         )
+        + f" (usable cores: {cpu['usable_cpus']})"
     )
     weights = report["vlm_weights"]
     print(

@@ -10,11 +10,11 @@ the minutes to validation SR 0.5 / 0.8 / 0.9, and the machine's speed on two fix
 with the budget the same work would take on the development machine.
 
 `--vs NAME` trains a second config under the same budget at the same time: each run in its own process
-pinned to one core (its learner, labeller and env share that core; with one usable core the cpu profile
-leaves `train.collect_in_worker` off, since a worker there would only share it), so both get the same
-machine. A single run uses both cores (with the cpu profile the envs collect in a worker process beside
-the learner), so its minutes buy about twice a `--vs` run's work. The run folders stay: an
-interrupted run continues with `vlmrl train --resume`.
+pinned to one core of those the command may use, so a `taskset` mask is kept (its learner, labeller and
+env share that core; with one usable core the cpu profile leaves `train.collect_in_worker` off, since a
+worker there would only share it), so both get the same machine. A single run uses both cores (with the
+cpu profile the envs collect in a worker process beside the learner), so its minutes buy about twice a
+`--vs` run's work. The run folders stay: an interrupted run continues with `vlmrl train --resume`.
 `RESULT_FILE` in the `--run-dir` folder holds the machine figures and `reference_minutes` from the start on
 (an interrupted run keeps them) and the whole JSON once the command ends.
 """
@@ -30,6 +30,7 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
+from vlmrl.core.machine import usable_cpu_ids
 from vlmrl.core.vocabulary import density_list
 
 SR_THRESHOLDS = (0.5, 0.8, 0.9)
@@ -170,9 +171,16 @@ def _job(args: argparse.Namespace, name: str, root: Path, every: float, index: i
         "test_seeds": list(args.test_seeds),
         "test_scenarios": list(args.test_scenarios),
         "test_scenario_traffic": list(args.test_scenario_traffic),  # empty: each preset's own
-        "pin_core": None if args.vs is None else index % max(os.cpu_count() or 1, 1),
+        "pin_core": None if args.vs is None else _vs_core(index),
         "progress": not args.no_progress,
     }
+
+
+def _vs_core(index: int) -> int:
+    """The core a `--vs` run is pinned to: the index-th of the cores this process may use (both runs share
+    the one core of a one-core mask)."""
+    cores = usable_cpu_ids()
+    return cores[index % len(cores)]
 
 
 def _check(job: dict[str, Any]):

@@ -5,10 +5,15 @@ from __future__ import annotations
 import os
 
 
-def usable_cpus() -> int:
-    """The CPUs this process may run on: its affinity mask where the OS keeps one (a `taskset`, or a run
-    `bench learn --vs` pinned to one core), else every CPU of the machine."""
+def usable_cpu_ids() -> list[int]:
+    """The ids of the CPUs this process may run on, ascending: its affinity mask where the OS keeps one (a
+    `taskset`, or a run `bench learn --vs` pinned to one core), else every CPU of the machine."""
     try:
-        return len(os.sched_getaffinity(0))
+        return sorted(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
-        return os.cpu_count() or 1
+        return list(range(os.cpu_count() or 1))
+
+
+def usable_cpus() -> int:
+    """How many CPUs this process may run on (see `usable_cpu_ids`)."""
+    return len(usable_cpu_ids())

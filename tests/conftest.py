@@ -1,5 +1,8 @@
 """Shared test helpers: CARLA's own towns from ../shared/maps/carla, skipped with a reason when absent."""
 
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -21,6 +24,17 @@ def _isolated_map_cache(tmp_path_factory: pytest.TempPathFactory):
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv("VLMRL_CACHE_DIR", str(tmp_path_factory.mktemp("map-cache")))
         yield
+
+
+@contextmanager
+def only_cpus(cpus: set[int]) -> Iterator[None]:
+    """This process under a real CPU affinity mask of `cpus` (as a `taskset` gives), restored afterwards."""
+    everything = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, cpus)
+    try:
+        yield
+    finally:
+        os.sched_setaffinity(0, everything)
 
 
 def straight_road_xodr(lane_type: str = "driving", length_m: float = 100.0) -> str:

@@ -85,14 +85,13 @@ def test_reference_minutes_scale_a_cpu_budget_by_the_cpu_rate_and_a_wall_budget_
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this OS")
 def test_vs_runs_are_pinned_to_cores_of_the_affinity_mask():
+    from conftest import only_cpus
+
     from vlmrl.bench.learn import _vs_core
 
     everything = os.sched_getaffinity(0)
-    try:
-        os.sched_setaffinity(0, {max(everything)})  # a `taskset` without the machine's first cores
+    with only_cpus({max(everything)}):  # a `taskset` without the machine's first cores
         assert _vs_core(0) == _vs_core(1) == max(everything)
-    finally:
-        os.sched_setaffinity(0, everything)
     cores = sorted(everything)
     assert [_vs_core(0), _vs_core(1)] == [cores[0], cores[1 % len(cores)]]
 

@@ -153,12 +153,11 @@ def test_cpu_profile_collects_in_a_worker_where_sac_has_a_second_core(monkeypatc
 
 @pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="no CPU affinity on this OS")
 def test_usable_cpus_follow_the_affinity_mask():
+    from conftest import only_cpus
+
     everything = os.sched_getaffinity(0)
-    try:
-        os.sched_setaffinity(0, {min(everything)})
+    with only_cpus({min(everything)}):
         assert usable_cpus() == 1
-    finally:
-        os.sched_setaffinity(0, everything)
     assert usable_cpus() == len(everything)
 
 
